@@ -1,0 +1,32 @@
+"""Feature keys and shared sizes: the contract between the environment, the dataset and the policy."""
+
+from lerobot.utils.constants import ACTION, OBS_STATE
+
+# 9-D end-effector pose: position (3, metres, world frame) + 6-D rotation (first two columns of R).
+POSE_DIM = 9
+OBS_GOAL = "observation.goal"
+OBS_POINT_CLOUD = "observation.point_cloud"
+# 1 for a real point, 0 for padding; a cloud whose mask is all zero is empty (no guidance).
+OBS_POINT_CLOUD_MASK = "observation.point_cloud_mask"
+
+# Raw keys the Gymnasium environment returns, before LeRobot's preprocess_observation.
+ENV_STATE = "agent_pos"
+ENV_GOAL = "goal"
+ENV_POINT_CLOUD = "point_cloud"
+ENV_POINT_CLOUD_MASK = "point_cloud_mask"
+
+TASK_DESCRIPTION = "Move the end-effector to the target object without touching any obstacle."
+
+__all__ = [
+    "ACTION",
+    "OBS_STATE",
+    "POSE_DIM",
+    "OBS_GOAL",
+    "OBS_POINT_CLOUD",
+    "OBS_POINT_CLOUD_MASK",
+    "ENV_STATE",
+    "ENV_GOAL",
+    "ENV_POINT_CLOUD",
+    "ENV_POINT_CLOUD_MASK",
+    "TASK_DESCRIPTION",
+]

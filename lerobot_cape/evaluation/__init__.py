@@ -1,0 +1,1 @@
+"""Evaluation: the paper's comparison (Table I), its ablations, and the reports built from them."""
