@@ -89,13 +89,18 @@ def euler_to_matrix(euler: np.ndarray, order: str = "xyz") -> np.ndarray:
     frame, lower case, e.g. ``"xyz"`` = roll, pitch, yaw as in ROS: R = Rz(yaw) Ry(pitch) Rx(roll).
     Upper case (``"XYZ"``) means intrinsic rotations about the moving axes.
     """
-    if len(order) != 3 or not (order.islower() or order.isupper()) or set(order.lower()) - set("xyz"):
-        raise ValueError(f"order: expected three of x/y/z, all lower (extrinsic) or all upper (intrinsic), got {order!r}")
+    axes = order.lower()
+    valid = len(order) == 3 and (order.islower() or order.isupper()) and not set(axes) - set("xyz")
+    if not valid or axes[0] == axes[1] or axes[1] == axes[2]:
+        raise ValueError(
+            f"order: expected three of x/y/z with no axis twice in a row, all lower (extrinsic) or all "
+            f"upper (intrinsic), got {order!r}"
+        )
     euler = np.asarray(euler, dtype=np.float64)
     if euler.shape[-1] != 3:
         raise ValueError(f"euler: expected shape (..., 3), got {euler.shape}")
     result = np.broadcast_to(np.eye(3), euler.shape[:-1] + (3, 3)).copy()
-    for axis, angle in zip(order.lower(), np.moveaxis(euler, -1, 0)):
+    for axis, angle in zip(axes, np.moveaxis(euler, -1, 0)):
         rotation = _axis_rotation(axis, angle)
         result = rotation @ result if order.islower() else result @ rotation
     return result

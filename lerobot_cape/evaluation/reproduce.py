@@ -40,7 +40,8 @@ def plan_jobs(config: dict) -> list[Job]:
     """Every evaluation job the config asks for; identical episodes for every method of a study."""
     jobs = []
     table_episodes = spread_episodes(config["table"]["episodes"])
-    for cell in TABLE_CELLS:
+    tasks = config["table"].get("tasks", [c.task for c in TABLE_CELLS])
+    for cell in (c for c in TABLE_CELLS if c.task in tasks):
         for method, overrides in METHODS.items():
             jobs.append(Job(method, cell.task, table_episodes, dict(overrides), "table",
                             videos=config["table"].get("videos", 0)))

@@ -1,0 +1,63 @@
+"""The comparison runs every method on identical episodes, and the report accounts for all of them."""
+
+import pytest
+
+from lerobot_cape.evaluation.methods import METHODS, TABLE_CELLS
+from lerobot_cape.evaluation.report import summarise, table_one
+from lerobot_cape.evaluation.reproduce import plan_jobs, spread_episodes
+
+
+def test_a_full_cell_covers_every_benchmark_episode_once():
+    assert sorted(spread_episodes(100)) == list(range(100))
+
+
+def test_fewer_episodes_spread_over_layouts_and_initial_poses():
+    episodes = spread_episodes(10)
+    assert len(set(episodes)) == 10
+    assert len({e // 5 for e in episodes}) == 10  # ten different layouts
+    assert {e % 5 for e in episodes} == set(range(5))  # every initial pose
+
+
+def test_episode_count_outside_the_benchmark_is_rejected():
+    with pytest.raises(ValueError, match="episodes"):
+        spread_episodes(101)
+
+
+def test_every_method_gets_the_same_episodes_in_every_cell():
+    jobs = plan_jobs({"table": {"episodes": 7}})
+    assert len(jobs) == len(METHODS) * len(TABLE_CELLS)
+    for cell in TABLE_CELLS:
+        episode_sets = {job.episodes for job in jobs if job.task == cell.task}
+        assert len(episode_sets) == 1
+
+
+def test_ablations_sweep_the_requested_settings():
+    config = {
+        "table": {"episodes": 1, "tasks": []},
+        "ablations": {
+            "lambda": {"tasks": ["medium_full"], "values": [0.05, 1.0], "episodes": 2},
+            "m_delta": {"task": "medium_wrist", "m": [2, 3], "delta": [2, 4], "episodes": 2},
+            "chi": {"task": "medium_wrist", "values": [2, 5, 9], "episodes": 2},
+        },
+    }
+    jobs = plan_jobs(config)
+    assert {j.overrides["guidance_scale"] for j in jobs if j.study == "lambda"} == {0.05, 1.0}
+    assert len([j for j in jobs if j.study == "m_delta"]) == 2 * 2 + 2  # + the "Noise" column per m
+    assert sorted(j.overrides["chi"] for j in jobs if j.study == "chi") == [2, 5, 9]
+    assert len({j.name for j in jobs}) == len(jobs)  # no two jobs write the same file
+
+
+def _record(method, outcome, refinement_s=(0.01,)):
+    return {"study": "table", "method": method, "task": "easy_full", "seed": 0, "overrides": {},
+            "outcome": outcome, "steps": 10, "hand_collision": outcome == "collision", "min_clearance": 0.1,
+            "first_plan_s": [0.05], "refinement_s": list(refinement_s)}
+
+
+def test_rates_sum_to_one_and_frequency_is_inverse_mean_refinement_time():
+    records = [_record("CAPE", "success"), _record("CAPE", "collision", (0.03,)), _record("CAPE", "not_completed")]
+    s = summarise(records)
+    assert s["SR"] + s["CR"] + s["NCR"] == pytest.approx(1.0)
+    assert s["SR"] == pytest.approx(1 / 3)
+    assert s["refinement_hz"] == pytest.approx(1 / 0.016666666)
+    assert s["hand_collision_share"] == 1.0
+    assert table_one(records)["CAPE"]["cells"]["easy_full"]["episodes"] == 3
