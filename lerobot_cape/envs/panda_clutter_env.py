@@ -1,0 +1,376 @@
+"""The Franka Panda clutter benchmark as a Gymnasium environment.
+
+One step = one absolute 9-D TCP target (position + 6-D rotation, world frame). Inverse kinematics
+(mink, `robot/ik.py`) turns it into joint position targets, and the joint position servos track
+them over the 0.1 s control period (50 physics steps of 2 ms), so the TCP moves as a real arm's
+would, tracking error included. Contacts are checked after every physics step.
+
+Outcomes (info["outcome"], also the metrics file):
+- "success": the TCP is within `goal_position_tolerance` (default 0.03 m) of the goal position and
+  within `goal_orientation_tolerance` (default 20 deg, geodesic angle) of the goal orientation,
+  with no collision so far. The episode terminates.
+- "collision": any contact between a robot geom (arm, hand, fingers) and an obstacle geom at any
+  physics step. The episode terminates. `hand_collision` says whether the hand or fingers touched.
+- "not_completed": truncated at `max_episode_steps` without either.
+- "running": the episode is still going.
+Reward: 1.0 on the step that succeeds, else 0.0. Success is checked at the end of each control step.
+info["min_clearance"]: the smallest signed robot-obstacle distance of the episode so far (m; the
+distance at every control step, the contact depth of any physics step; capped at 0.5 m).
+
+Observations: `agent_pos` (9) TCP pose, `goal` (9) goal TCP pose, `point_cloud` (P, 3) world-frame
+metres and `point_cloud_mask` (P,), 1 = real point, 0 = padding (zero rows after the real ones).
+- full regime: P points uniform over the exposed surfaces (all but the bottom face on the table) of
+  every obstacle, drawn at reset from `np_random` (the obstacles do not move).
+- wrist regime: every control step, the wrist camera's depth image (obstacle geom group only, so
+  the robot, the table and the target never appear) is back-projected with the camera's fovy and
+  added to the episode's cloud, one point per `voxel_size` voxel; above P points a random subset.
+The target object is the goal, not an obstacle: it has no contacts and is in neither cloud.
+
+Targets IK cannot reach (outside the workspace, or farther than the joint velocity limits allow in
+one control period) are tracked best-effort, never refused: info["ik_unreachable"] flags the step
+when the commanded joints leave the TCP more than `IK_UNREACHABLE_POSITION` (1 cm) or
+`IK_UNREACHABLE_ROTATION` (0.1 rad) from the target, and the metrics file counts such steps.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from lerobot_cape.constants import (
+    ENV_GOAL,
+    ENV_POINT_CLOUD,
+    ENV_POINT_CLOUD_MASK,
+    ENV_STATE,
+    POSE_DIM,
+    TASK_DESCRIPTION,
+)
+from lerobot_cape.envs.cameras import SceneCamera, WristDepthCamera
+from lerobot_cape.envs.contacts import ContactMonitor
+from lerobot_cape.envs.layouts import get_layout
+from lerobot_cape.envs.metrics import EpisodeMetrics, append_metrics
+from lerobot_cape.envs.mjcf import build_model
+from lerobot_cape.envs.point_cloud import VoxelCloud, fixed_size_cloud, sample_obstacle_surfaces
+from lerobot_cape.envs.scenes import N_EPISODES, REGIMES, SCENES, Layout, benchmark_episode
+from lerobot_cape.robot.ik import TcpTargetTracker
+from lerobot_cape.robot.panda_model import arm_qpos_indices
+from lerobot_cape.rotations import pose_from_position_matrix, rotation_angle_between
+
+CONTROL_PERIOD = 0.1  # s, one env step
+IK_UNREACHABLE_POSITION = 0.01  # m
+IK_UNREACHABLE_ROTATION = 0.1  # rad
+# Generous bounds on anything in the scene (the table spans x in [-0.2, 1.2], y in [-0.8, 0.8]).
+_POSITION_LOW, _POSITION_HIGH = np.array([-2.0, -2.0, -1.0]), np.array([2.0, 2.0, 2.0])
+# Where an action may point without being off the table; targets outside are still accepted.
+_ACTION_LOW = np.concatenate([[-0.2, -0.8, 0.0], -np.ones(6)]).astype(np.float32)
+_ACTION_HIGH = np.concatenate([[1.2, 0.8, 1.0], np.ones(6)]).astype(np.float32)
+
+
+def _pose_space(low_position: np.ndarray, high_position: np.ndarray) -> spaces.Box:
+    low = np.concatenate([low_position, -np.ones(6)]).astype(np.float32)
+    high = np.concatenate([high_position, np.ones(6)]).astype(np.float32)
+    return spaces.Box(low, high, dtype=np.float32)
+
+
+class PandaClutterEnv(gym.Env):
+    """Reach the target object through clutter without touching any obstacle.
+
+    Args:
+        scene: "concept" (Env1), "easy" (Env2), "medium" (Env3) or "hard" (Env4).
+        regime: "full" (points on every obstacle surface) or "wrist" (what the wrist depth camera
+            has seen so far in the episode).
+        max_episode_steps: horizon in control steps (0.1 s each).
+        point_cloud_size: P, rows of `point_cloud` / `point_cloud_mask`.
+        metrics_path: if set, one JSON line per finished episode is appended there (metrics.py).
+        render_mode: None or "rgb_array" (`render()` -> (render_height, render_width, 3) uint8).
+        goal_position_tolerance / goal_orientation_tolerance: success thresholds (m / rad).
+        wrist_camera_size: (height, width) of the wrist depth image; wrist_max_depth: its range (m).
+        voxel_size: the accumulated wrist cloud keeps one point per voxel of this size (m).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1 / CONTROL_PERIOD))}
+
+    def __init__(
+        self,
+        scene: str = "easy",
+        regime: str = "full",
+        max_episode_steps: int = 200,
+        point_cloud_size: int = 2048,
+        metrics_path: str | Path | None = None,
+        render_mode: str | None = None,
+        render_height: int = 480,
+        render_width: int = 640,
+        goal_position_tolerance: float = 0.03,
+        goal_orientation_tolerance: float = float(np.deg2rad(20.0)),
+        wrist_camera_size: tuple[int, int] = (96, 96),
+        wrist_max_depth: float = 1.5,
+        voxel_size: float = 0.01,
+    ):
+        if scene not in SCENES:
+            raise ValueError(f"scene: expected one of {list(SCENES)}, got {scene!r}")
+        if regime not in REGIMES:
+            raise ValueError(f"regime: expected one of {list(REGIMES)}, got {regime!r}")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode: expected None or 'rgb_array', got {render_mode!r}")
+        if int(max_episode_steps) < 1:
+            raise ValueError(f"max_episode_steps: expected a positive int, got {max_episode_steps}")
+        if int(point_cloud_size) < 1:
+            raise ValueError(f"point_cloud_size: expected a positive int, got {point_cloud_size}")
+        self.scene, self.regime = scene, regime
+        self.task = f"{scene}_{regime}"
+        self.task_description = TASK_DESCRIPTION
+        self._max_episode_steps = int(max_episode_steps)
+        self.point_cloud_size = int(point_cloud_size)
+        self.metrics_path = Path(metrics_path) if metrics_path else None
+        self.render_mode = render_mode
+        self.render_size = (int(render_height), int(render_width))
+        self.goal_position_tolerance = float(goal_position_tolerance)
+        self.goal_orientation_tolerance = float(goal_orientation_tolerance)
+        self.wrist_camera_size = tuple(int(v) for v in wrist_camera_size)
+        self.wrist_max_depth = float(wrist_max_depth)
+        self.voxel_size = float(voxel_size)
+
+        p = self.point_cloud_size
+        self.observation_space = spaces.Dict(
+            {
+                ENV_STATE: _pose_space(_POSITION_LOW, _POSITION_HIGH),
+                ENV_GOAL: _pose_space(_POSITION_LOW, _POSITION_HIGH),
+                ENV_POINT_CLOUD: spaces.Box(
+                    np.tile(_POSITION_LOW, (p, 1)).astype(np.float32),
+                    np.tile(_POSITION_HIGH, (p, 1)).astype(np.float32),
+                    dtype=np.float32,
+                ),
+                ENV_POINT_CLOUD_MASK: spaces.Box(0.0, 1.0, shape=(p,), dtype=np.float32),
+            }
+        )
+        self.action_space = spaces.Box(_ACTION_LOW, _ACTION_HIGH, dtype=np.float32)
+
+        self._tracker = TcpTargetTracker(control_period=CONTROL_PERIOD)
+        self.layout: Layout | None = None
+        self.model: mujoco.MjModel | None = None
+        self.data: mujoco.MjData | None = None
+        self._wrist_camera: WristDepthCamera | None = None
+        self._scene_camera: SceneCamera | None = None
+        self._episode: dict | None = None
+
+    # --- simulation -------------------------------------------------------------------------
+
+    def _load_layout(self, layout: Layout) -> None:
+        """Builds the layout's model (a few ms) and the cameras that belong to it."""
+        self._close_cameras()
+        self.layout = layout
+        self.model = build_model(layout, self.render_size)
+        self.data = mujoco.MjData(self.model)
+        self._qpos_indices = arm_qpos_indices(self.model)
+        self._tcp_site = self.model.site("tcp").id
+        self._contacts = ContactMonitor(self.model)
+        self._substeps = int(round(CONTROL_PERIOD / self.model.opt.timestep))
+
+    def _tcp_pose(self) -> np.ndarray:
+        return pose_from_position_matrix(
+            self.data.site_xpos[self._tcp_site], self.data.site_xmat[self._tcp_site].reshape(3, 3)
+        )
+
+    def _physics(self, joint_target: np.ndarray) -> tuple[float, bool]:
+        """One control period: (deepest robot-obstacle contact distance, +inf if none; whether the
+        hand was in contact) over every physics step of it."""
+        self.data.ctrl[:] = joint_target
+        deepest, hand = np.inf, False
+        for _ in range(self._substeps):
+            mujoco.mj_step(self.model, self.data)
+            # mj_step's contacts belong to the state it started from; the final state is checked below.
+            distance, hand_hit = self._contacts.robot_obstacle_contact(self.data)
+            deepest, hand = min(deepest, distance), hand or hand_hit
+        mujoco.mj_forward(self.model, self.data)
+        distance, hand_hit = self._contacts.robot_obstacle_contact(self.data)
+        return min(deepest, distance), hand or hand_hit
+
+    # --- observation ------------------------------------------------------------------------
+
+    def _wrist_view(self) -> None:
+        if self._wrist_camera is None:
+            self._wrist_camera = WristDepthCamera(
+                self.model, *self.wrist_camera_size, max_depth=self.wrist_max_depth
+            )
+        self._seen.add(self._wrist_camera.world_points(self.data))
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        points = self._full_cloud if self.regime == "full" else self._seen.points
+        cloud, mask = fixed_size_cloud(points, self.point_cloud_size, self.np_random)
+        return {
+            ENV_STATE: self._tcp_pose().astype(np.float32),
+            ENV_GOAL: np.asarray(self.layout.goal_pose, dtype=np.float32),
+            ENV_POINT_CLOUD: cloud,
+            ENV_POINT_CLOUD_MASK: mask,
+        }
+
+    def _info(self, ik_unreachable: bool = False) -> dict:
+        episode = self._episode
+        return {
+            "is_success": episode["outcome"] == "success",
+            "collision": episode["collision"],
+            "hand_collision": episode["hand_collision"],
+            "outcome": episode["outcome"],
+            "min_clearance": episode["min_clearance"],
+            "ik_unreachable": bool(ik_unreachable),
+            "layout": self.layout.index,
+            "initial_pose": episode["initial_pose"],
+        }
+
+    # --- Gymnasium API ----------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """`seed=k` plays benchmark episode k % 100 (layout (k // 5) % 20, initial pose k % 5).
+
+        Without a seed, the episode is drawn from `np_random`.
+        """
+        super().reset(seed=seed)
+        self._record_unfinished_episode()
+        episode = int(seed) % N_EPISODES if seed is not None else int(self.np_random.integers(N_EPISODES))
+        layout_index, pose_index = benchmark_episode(episode)
+        layout = get_layout(self.scene, layout_index)
+        if layout is not self.layout:
+            self._load_layout(layout)
+        initial = layout.initial_poses[pose_index]
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[self._qpos_indices] = initial.qpos
+        self.data.ctrl[:] = initial.qpos
+        mujoco.mj_forward(self.model, self.data)
+
+        self._full_cloud = (
+            sample_obstacle_surfaces(layout.obstacles, self.point_cloud_size, self.np_random)
+            if self.regime == "full"
+            else None
+        )
+        self._seen = VoxelCloud(self.voxel_size)
+        if self.regime == "wrist":
+            self._wrist_view()
+        self._episode = {
+            "seed": None if seed is None else int(seed),
+            "initial_pose": pose_index,
+            "steps": 0,
+            "outcome": "running",
+            "collision": False,
+            "hand_collision": False,
+            "min_clearance": self._contacts.clearance(self.data),
+            "path_length": 0.0,
+            "ik_unreachable_steps": 0,
+            "recorded": False,
+        }
+        return self._observation(), self._info()
+
+    def step(self, action):
+        if self._episode is None:
+            raise RuntimeError("step() called before reset()")
+        target = self._check_action(action)
+        episode = self._episode
+        q_current = self.data.qpos[self._qpos_indices].copy()
+        ik = self._tracker.track(q_current, target)
+        unreachable = ik.position_error > IK_UNREACHABLE_POSITION or ik.rotation_error > IK_UNREACHABLE_ROTATION
+        position_before = self.data.site_xpos[self._tcp_site].copy()
+
+        contact_distance, hand = self._physics(ik.q)
+
+        episode["steps"] += 1
+        episode["ik_unreachable_steps"] += int(unreachable)
+        episode["path_length"] += float(np.linalg.norm(self.data.site_xpos[self._tcp_site] - position_before))
+        episode["collision"] = episode["collision"] or contact_distance < np.inf
+        episode["hand_collision"] = episode["hand_collision"] or hand
+        # A contact between control steps counts even when the arm is clear again at the step's end.
+        clearance = min(self._contacts.clearance(self.data), contact_distance)
+        episode["min_clearance"] = min(episode["min_clearance"], clearance)
+        if self.regime == "wrist":
+            self._wrist_view()
+
+        reward = 0.0
+        if episode["collision"]:
+            episode["outcome"] = "collision"
+        elif self._at_goal():
+            episode["outcome"] = "success"
+            reward = 1.0
+        terminated = episode["outcome"] in ("success", "collision")
+        truncated = not terminated and episode["steps"] >= self._max_episode_steps
+        if truncated:
+            episode["outcome"] = "not_completed"
+        observation, info = self._observation(), self._info(unreachable)
+        if terminated or truncated:
+            self._record_episode()
+        return observation, reward, terminated, truncated, info
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            raise ValueError(f"render_mode: render() needs 'rgb_array', the env was made with {self.render_mode!r}")
+        if self.data is None:
+            raise RuntimeError("render() called before reset()")
+        if self._scene_camera is None:
+            self._scene_camera = SceneCamera(self.model, *self.render_size)
+        return self._scene_camera.render(self.data)
+
+    def close(self):
+        self._record_unfinished_episode()
+        self._close_cameras()
+
+    # --- helpers ----------------------------------------------------------------------------
+
+    def _check_action(self, action) -> np.ndarray:
+        target = np.asarray(action, dtype=np.float64)
+        if target.shape != (POSE_DIM,):
+            raise ValueError(
+                f"action: expected a 9-D TCP pose (position + 6-D rotation) of shape (9,), got shape {target.shape}"
+            )
+        if not np.all(np.isfinite(target)):
+            raise ValueError(f"action: expected finite values, got {target.tolist()}")
+        first, second = target[3:6], target[6:9]
+        norms = np.linalg.norm(first) * np.linalg.norm(second)
+        if norms < 1e-12 or np.linalg.norm(np.cross(first, second)) < 1e-6 * norms:
+            raise ValueError(
+                f"action: the 6-D rotation needs two non-zero, non-parallel columns, got {target[3:].tolist()}"
+            )
+        return target
+
+    def _at_goal(self) -> bool:
+        pose = self._tcp_pose()
+        goal = np.asarray(self.layout.goal_pose)
+        position_error = np.linalg.norm(pose[:3] - goal[:3])
+        rotation_error = float(rotation_angle_between(pose[3:], goal[3:]))
+        return position_error <= self.goal_position_tolerance and rotation_error <= self.goal_orientation_tolerance
+
+    def _record_episode(self) -> None:
+        episode = self._episode
+        if episode["recorded"]:
+            return
+        episode["recorded"] = True
+        if self.metrics_path is None:
+            return
+        append_metrics(
+            self.metrics_path,
+            EpisodeMetrics(
+                scene=self.scene,
+                regime=self.regime,
+                layout=self.layout.index,
+                initial_pose=episode["initial_pose"],
+                seed=episode["seed"],
+                outcome=episode["outcome"],
+                steps=episode["steps"],
+                path_length=episode["path_length"],
+                min_clearance=episode["min_clearance"],
+                hand_collision=episode["hand_collision"],
+                ik_unreachable_steps=episode["ik_unreachable_steps"],
+            ),
+        )
+
+    def _record_unfinished_episode(self) -> None:
+        """An episode cut short from outside (a TimeLimit wrapper, a reset mid-episode) still counts."""
+        if self._episode is not None and not self._episode["recorded"] and self._episode["steps"] > 0:
+            self._episode["outcome"] = "not_completed"
+            self._record_episode()
+
+    def _close_cameras(self) -> None:
+        for camera in (self._wrist_camera, self._scene_camera):
+            if camera is not None:
+                camera.close()
+        self._wrist_camera = self._scene_camera = None

@@ -1,0 +1,210 @@
+"""The benchmark's scenes as data: what obstacles a scene has, where they stand, and which episode a seed picks.
+
+Nothing here touches MuJoCo. A `Layout` (obstacles, target object, goal and the five initial robot
+poses) is plain data that prints, compares and round-trips through JSON; `layouts.py` samples and
+validates layouts with the robot model, `panda_clutter_env.py` simulates them.
+
+Obstacle sizes (metres; boxes give half-extents, cylinders radius and half-height, as MuJoCo does):
+
+    class    footprint half-size / radius    height (full)     shapes
+    small    0.015 - 0.035                   0.04 - 0.16       box, cylinder
+    medium   0.05 - 0.07                     0.12 - 0.24       box, cylinder
+    large    0.08 - 0.11                     0.16 - 0.26       box, cylinder
+    concept  0.04 along the path, 0.12 across 0.26             box (one wall across the straight path)
+
+Small obstacles stand anywhere over the task region; medium and large ones across the middle of a
+straight start-goal path (layouts.py).
+Env1 "concept": one wall standing squarely on the straight start-goal segment of every initial pose;
+Env2 "easy": 25 small; Env3 "medium": 15 small + 2 medium; Env4 "hard": 25 small + 2 large (paper, Fig. 2).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+# Benchmark layouts are drawn from seeds at and above this base; training data uses seeds from 0 upward.
+EVAL_SEED_BASE = 1_000_000
+N_LAYOUTS = 20
+N_INITIAL_POSES = 5
+N_EPISODES = N_LAYOUTS * N_INITIAL_POSES
+
+SCENE_NAMES = ("concept", "easy", "medium", "hard")
+REGIMES = ("full", "wrist")
+
+BOX = "box"
+CYLINDER = "cylinder"
+
+
+@dataclass(frozen=True)
+class SizeClass:
+    """Ranges an obstacle of one class is drawn from (metres)."""
+
+    name: str
+    half_footprint: tuple[float, float]  # box half-extent in x and y / cylinder radius
+    height: tuple[float, float]  # full height, the obstacle stands on the table
+
+
+SMALL = SizeClass("small", (0.015, 0.035), (0.04, 0.16))
+MEDIUM = SizeClass("medium", (0.05, 0.07), (0.12, 0.24))
+LARGE = SizeClass("large", (0.08, 0.11), (0.16, 0.26))
+
+# The concept wall: thin along the straight path, wide across it, low enough to pass over at the
+# 0.3 m TCP height limit but tall enough that a straight obstacle-free path hits it.
+CONCEPT_WALL_HALF_SIZE = (0.04, 0.12, 0.13)
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """How many obstacles of each class a scene has."""
+
+    name: str
+    index: int  # Env<index> in the paper
+    counts: tuple[tuple[SizeClass, int], ...] = ()
+
+    @property
+    def is_concept(self) -> bool:
+        return self.name == "concept"
+
+
+SCENES: dict[str, SceneSpec] = {
+    "concept": SceneSpec("concept", 1),
+    "easy": SceneSpec("easy", 2, ((SMALL, 25),)),
+    "medium": SceneSpec("medium", 3, ((MEDIUM, 2), (SMALL, 15))),
+    "hard": SceneSpec("hard", 4, ((LARGE, 2), (SMALL, 25))),
+}
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A static obstacle standing on the table; `size` follows MuJoCo's geom size convention."""
+
+    kind: str  # BOX or CYLINDER
+    position: tuple[float, float, float]  # centre, world frame; z = half height (it stands on z = 0)
+    size: tuple[float, ...]  # box: 3 half-extents; cylinder: (radius, half height)
+    yaw: float = 0.0  # rotation about the world z axis, radians
+
+    @property
+    def height(self) -> float:
+        return 2.0 * self.size[-1]
+
+    @property
+    def footprint_radius(self) -> float:
+        """Radius of the smallest vertical cylinder around the obstacle."""
+        return float(np.hypot(*self.size[:2])) if self.kind == BOX else float(self.size[0])
+
+    def rotation(self) -> np.ndarray:
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+    def quat(self) -> tuple[float, float, float, float]:
+        """MuJoCo [w, x, y, z] for the yaw."""
+        return (float(np.cos(self.yaw / 2)), 0.0, 0.0, float(np.sin(self.yaw / 2)))
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Exact Euclidean distance of (N, 3) world points to the solid (0 inside)."""
+        local = (np.asarray(points, dtype=np.float64) - self.position) @ self.rotation()
+        if self.kind == BOX:
+            outside = np.maximum(np.abs(local) - np.asarray(self.size), 0.0)
+            return np.linalg.norm(outside, axis=-1)
+        radius, half_height = self.size
+        radial = np.maximum(np.hypot(local[:, 0], local[:, 1]) - radius, 0.0)
+        vertical = np.maximum(np.abs(local[:, 2]) - half_height, 0.0)
+        return np.hypot(radial, vertical)
+
+    def surface_distance(self, points: np.ndarray) -> np.ndarray:
+        """Unsigned distance of (N, 3) world points to the obstacle's surface (0 on it)."""
+        local = (np.asarray(points, dtype=np.float64) - self.position) @ self.rotation()
+        if self.kind == BOX:
+            q = np.abs(local) - np.asarray(self.size)
+            outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
+            inside = np.minimum(q.max(axis=-1), 0.0)
+            return np.abs(outside + inside)
+        radius, half_height = self.size
+        q = np.stack([np.hypot(local[:, 0], local[:, 1]) - radius, np.abs(local[:, 2]) - half_height], -1)
+        outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
+        inside = np.minimum(q.max(axis=-1), 0.0)
+        return np.abs(outside + inside)
+
+
+@dataclass(frozen=True)
+class InitialPose:
+    """One initial robot state of a layout: joint positions and the TCP pose they give."""
+
+    qpos: tuple[float, ...]  # 7 arm joints, radians
+    tcp_pose: tuple[float, ...]  # 9-D
+
+
+@dataclass(frozen=True)
+class Layout:
+    """One benchmark layout: obstacles, the target object, the goal TCP pose and five initial poses."""
+
+    scene: str
+    index: int  # 0 .. N_LAYOUTS - 1
+    seed: int  # the seed it was drawn from (EVAL_SEED_BASE + ...), resampling attempts included
+    obstacles: tuple[Obstacle, ...]
+    target_position: tuple[float, float, float]  # grasp point on the target object (not an obstacle)
+    goal_pose: tuple[float, ...]  # 9-D TCP pose that reaches (grasps) the target object
+    goal_qpos: tuple[float, ...]  # a joint solution of goal_pose, used by the solvability check
+    initial_poses: tuple[InitialPose, ...] = field(default_factory=tuple)
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict) -> Layout:
+        return cls(
+            scene=data["scene"],
+            index=int(data["index"]),
+            seed=int(data["seed"]),
+            obstacles=tuple(
+                Obstacle(o["kind"], tuple(o["position"]), tuple(o["size"]), float(o["yaw"]))
+                for o in data["obstacles"]
+            ),
+            target_position=tuple(data["target_position"]),
+            goal_pose=tuple(data["goal_pose"]),
+            goal_qpos=tuple(data["goal_qpos"]),
+            initial_poses=tuple(InitialPose(tuple(p["qpos"]), tuple(p["tcp_pose"])) for p in data["initial_poses"]),
+        )
+
+    def describe(self) -> str:
+        """A human-readable summary (`print(layout.describe())`)."""
+        lines = [
+            f"scene {self.scene} layout {self.index} (seed {self.seed}): {len(self.obstacles)} obstacles",
+            f"  target object at {np.round(self.target_position, 3).tolist()}, "
+            f"goal TCP {np.round(self.goal_pose[:3], 3).tolist()}",
+        ]
+        for i, pose in enumerate(self.initial_poses):
+            lines.append(f"  initial pose {i}: TCP {np.round(pose.tcp_pose[:3], 3).tolist()}")
+        for o in self.obstacles:
+            lines.append(
+                f"  {o.kind:8s} at {np.round(o.position, 3).tolist()} size {np.round(o.size, 3).tolist()} "
+                f"yaw {o.yaw:.2f}"
+            )
+        return "\n".join(lines)
+
+    def dumps(self) -> str:
+        return json.dumps(self.to_json())
+
+
+def benchmark_episode(seed: int) -> tuple[int, int]:
+    """`reset(seed=k)` plays benchmark episode k % 100: layout (k // 5) % 20, initial pose k % 5.
+
+    `lerobot-eval` seeds episode i with start_seed + i, so `--seed=0 --eval.n_episodes=100` (or any
+    multiple of 100 as start seed) covers every layout and initial pose exactly once.
+    """
+    if seed < 0:
+        raise ValueError(f"seed: expected a non-negative int, got {seed}")
+    episode = seed % N_EPISODES
+    return episode // N_INITIAL_POSES, episode % N_INITIAL_POSES
+
+
+def parse_task(task: str) -> tuple[str, str]:
+    """'medium_wrist' -> ('medium', 'wrist')."""
+    scene, _, regime = str(task).partition("_")
+    if scene not in SCENES or regime not in REGIMES:
+        valid = [f"{s}_{r}" for r in REGIMES for s in SCENE_NAMES]
+        raise ValueError(f"task: expected one of {valid}, got {task!r}")
+    return scene, regime
