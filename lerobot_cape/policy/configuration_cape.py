@@ -1,0 +1,246 @@
+"""Configuration of the `cape` policy (CAPE: context-aware diffusion policy via proximal mode expansion)."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from huggingface_hub.constants import CONFIG_NAME
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import FeatureType, NormalizationMode
+from lerobot.optim.optimizers import AdamConfig
+
+from lerobot_cape.constants import ACTION, OBS_GOAL, OBS_STATE, POSE_DIM
+
+PLANNERS = ("cape", "mpd", "mpd_refine", "dp_guidance")
+PRIOR_RESAMPLINGS = ("interpolate", "pad")
+
+
+def require_cape_checkpoint(pretrained_name_or_path: str | Path) -> None:
+    """Raise a ValueError when a local checkpoint's config.json is of another policy type."""
+    config_file = Path(pretrained_name_or_path) / CONFIG_NAME
+    if os.path.isfile(config_file):
+        with open(config_file) as f:
+            saved_type = json.load(f).get("type")
+        if saved_type != "cape":
+            raise ValueError(
+                f"{config_file}: expected a checkpoint of policy type 'cape', got type {saved_type!r}"
+            )
+
+
+@PreTrainedConfig.register_subclass("cape")
+@dataclass
+class CapeConfig(PreTrainedConfig):
+    """Configuration of the CAPE policy: a trajectory diffusion model plus the inference-time planners.
+
+    Defaults are the paper's (hyperparameter table of CAPE-paper.tex). The fields users usually change are
+    `planner` (at evaluation time: one checkpoint runs all four methods), `guidance_scale`, `delta`, `m`,
+    `chi`, and, for training, the network size (`unet_base_dim`, `unet_dim_mults`).
+
+    Training data (plain `lerobot-train` on a LeRobotDataset whose episodes are demonstrations): every
+    dataset frame is a random start point along its demonstration. `action_delta_indices` =
+    `range(max_demonstration_length)` brings the rest of the demonstration (padding flagged in
+    `action_is_pad`), `observation_delta_indices` = `range(-history_length + 1, 1)` brings the state history
+    (LeRobot applies it to every `observation.*` key, so `observation.goal` arrives as (B, H, 9) and the
+    last entry is used). The training trajectory is `[state_t, action_t, ..., last non-pad action]` (the
+    last action of an episode is the goal), resampled to `horizon` waypoints: linear interpolation by index
+    when longer, end-padding with the goal when shorter (`lerobot_cape.policy.trajectory`).
+
+    Normalisation: `observation.state`, `observation.goal` and `action` are min-max normalised to [-1, 1]
+    with the ACTION's dataset statistics, so start, goal and trajectory share one space and the boundary
+    clamping is consistent. The collision cost is computed in metres: the model keeps the action statistics
+    as buffers (saved in the checkpoint) and unnormalises positions differentiably inside the cost.
+    `observation.point_cloud` (B, P, 3, metres, world frame) and `observation.point_cloud_mask` (B, P) are
+    never normalised.
+
+    Planners (`planner`), all using the same network and the same guidance (Algorithm 1):
+      - "cape": Algorithm 2. A first plan from Gaussian noise with T guided denoising steps; its waypoints
+        1..m are executed (waypoint 0 is the current state); before every next prefix the unexecuted rest
+        is linearly interpolated by index, together with the current state and the goal, to `horizon`
+        waypoints (or end-padded, see `prior_resampling`), noised to level `delta` with the forward process
+        q(tau_delta | tau_0), and denoised from `delta` with the current point cloud and context (delta
+        network passes per refinement).
+      - "mpd": Motion Planning Diffusion (Carvalho et al.). One guided plan from noise at the start of the
+        episode; the whole plan (waypoints 1..N-1) is executed, then the goal is held. Never re-plans.
+      - "mpd_refine": MPD with prior-free refinement. A new guided plan from Gaussian noise (T passes) with
+        the current context every m waypoints, start and goal clamped.
+      - "dp_guidance": Diffusion-Policy-style receding horizon with guidance. A new guided plan from noise
+        every m waypoints; the goal is only conditioning (only the start is clamped, not the goal).
+
+    Args:
+        horizon: N, waypoints per planned trajectory (waypoint 0 is the start, N-1 the goal). Must be
+            divisible by 2 ** (len(unet_dim_mults) - 1).
+        pose_dim: d, size of one waypoint: position (3, metres) + 6-D rotation (first two columns of R).
+        history_length: H, number of past end-effector states (current included) in the task context.
+        max_demonstration_length: frames of the longest demonstration; the action window per training
+            sample (`action_delta_indices`). The contract's datasets have at most 96 frames.
+        num_diffusion_steps: T, diffusion steps of the DDPM (noise levels 1..T).
+        beta_start: first beta of the exponential variance schedule (MPD's `exponential_beta_schedule`).
+        beta_end: last beta of that schedule before clipping; betas are clipped to `max_beta` so that
+            alpha_T > 0 and the posterior mean stays finite.
+        max_beta: upper clip of the betas.
+        clip_denoised: clip the epsilon-implied clean trajectory to the normalised data range [-1, 1] before
+            forming the posterior mean (as MPD does). With False the posterior mean is exactly the paper's
+            1/sqrt(alpha_t) (tau_t - (1-alpha_t)/sqrt(1-alpha_bar_t) eps).
+        unet_base_dim: channels of the first U-Net level.
+        unet_dim_mults: channel multipliers per U-Net level (one downsampling between levels).
+        unet_kernel_size: temporal convolution kernel size.
+        context_dim: width of the task-context tokens (start, goal, H history states) the U-Net
+            cross-attends to.
+        attention_heads: heads of every cross-attention layer (must divide every level's channels).
+        time_embed_dim: width of the diffusion-step embedding.
+        planner: which inference method runs: "cape", "mpd", "mpd_refine" or "dp_guidance" (see above).
+            Overridable at evaluation: `lerobot-eval --policy.path=... --policy.planner=mpd`.
+        delta: intermediate noise level of the CAPE prior (network passes per refinement), 1 <= delta <= T.
+        prior_resampling: how the CAPE prior (current state, unexecuted rest, goal: N - m points) is made N
+            waypoints again. "interpolate": the paper's LinearInterpolate, stretched by index (the waypoint
+            spacing shrinks by (N-1-m)/(N-1) at every refinement, so the approach to the goal slows down
+            geometrically); "pad": the training normalisation, end-padded with the goal (spacing kept).
+        m: trajectory prefix length, waypoints executed between two (re)plans.
+        guidance_scale: lambda, strength of the collision-cost gradient step.
+        chi: guidance start step; guidance is applied at denoising steps t <= chi.
+        sphere_radius: r_eef, radius (m) of the sphere approximating the end-effector in the cost.
+        safety_margin: epsilon, safety distance (m) added to the radius in the cost.
+        workspace_margin: a goal whose position lies outside the training positions' bounding box (action
+            statistics min/max) enlarged by this margin (m) on every side is rejected with a ValueError.
+        optimizer_lr: Adam learning rate.
+        optimizer_betas: Adam betas.
+        optimizer_eps: Adam epsilon.
+        optimizer_weight_decay: Adam weight decay.
+        optimizer_grad_clip_norm: gradient-norm clip used by lerobot-train.
+        normalization_mapping: LeRobot's per-feature-type normalisation; CAPE supports MIN_MAX only (the
+            in-cost unnormalisation assumes it).
+    """
+
+    horizon: int = 32
+    pose_dim: int = POSE_DIM
+    history_length: int = 8
+    max_demonstration_length: int = 96
+
+    num_diffusion_steps: int = 25
+    beta_start: float = 1e-4
+    beta_end: float = 1.0
+    max_beta: float = 0.999
+    clip_denoised: bool = True
+
+    unet_base_dim: int = 32
+    unet_dim_mults: tuple[int, ...] = (1, 2, 4)
+    unet_kernel_size: int = 5
+    context_dim: int = 64
+    attention_heads: int = 4
+    time_embed_dim: int = 64
+
+    planner: str = "cape"
+    delta: int = 2
+    prior_resampling: str = "interpolate"
+    m: int = 2
+    guidance_scale: float = 0.2
+    chi: int = 5
+    sphere_radius: float = 0.08
+    safety_margin: float = 0.06
+    workspace_margin: float = 0.05
+
+    optimizer_lr: float = 1e-4
+    optimizer_betas: tuple[float, float] = (0.9, 0.999)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 0.0
+    optimizer_grad_clip_norm: float = 10.0
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "STATE": NormalizationMode.MIN_MAX,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.unet_dim_mults = tuple(self.unet_dim_mults)
+        if self.planner not in PLANNERS:
+            raise ValueError(f"planner: expected one of {PLANNERS}, got {self.planner!r}")
+        if self.prior_resampling not in PRIOR_RESAMPLINGS:
+            raise ValueError(
+                f"prior_resampling: expected one of {PRIOR_RESAMPLINGS}, got {self.prior_resampling!r}"
+            )
+        if not 1 <= self.delta <= self.num_diffusion_steps:
+            raise ValueError(
+                f"delta: expected 1 <= delta <= num_diffusion_steps={self.num_diffusion_steps}, got {self.delta}"
+            )
+        if not 1 <= self.m <= self.horizon - 2:
+            raise ValueError(f"m: expected 1 <= m <= horizon - 2 = {self.horizon - 2}, got {self.m}")
+        if not 0 <= self.chi <= self.num_diffusion_steps:
+            raise ValueError(f"chi: expected 0 <= chi <= {self.num_diffusion_steps}, got {self.chi}")
+        if self.guidance_scale < 0:
+            raise ValueError(f"guidance_scale: expected lambda >= 0, got {self.guidance_scale}")
+        if self.history_length < 1:
+            raise ValueError(f"history_length: expected >= 1, got {self.history_length}")
+        downsampling = 2 ** (len(self.unet_dim_mults) - 1)
+        if self.horizon % downsampling != 0:
+            raise ValueError(
+                f"horizon: expected a multiple of 2 ** (len(unet_dim_mults) - 1) = {downsampling}, "
+                f"got {self.horizon}"
+            )
+        for level_dim in (self.unet_base_dim * mult for mult in self.unet_dim_mults):
+            if level_dim % self.attention_heads != 0:
+                raise ValueError(
+                    f"attention_heads: expected a divisor of every U-Net level width, got "
+                    f"{self.attention_heads} for width {level_dim}"
+                )
+        for feature_type in ("STATE", "ACTION"):
+            if NormalizationMode(self.normalization_mapping.get(feature_type)) is not NormalizationMode.MIN_MAX:
+                raise ValueError(
+                    f"normalization_mapping[{feature_type!r}]: expected MIN_MAX (the collision cost "
+                    f"unnormalises with min/max), got {self.normalization_mapping.get(feature_type)!r}"
+                )
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path: str | Path, **kwargs) -> PreTrainedConfig:
+        """LeRobot's loader, refusing a checkpoint whose config is another policy type."""
+        require_cape_checkpoint(pretrained_name_or_path)
+        config = super().from_pretrained(pretrained_name_or_path, **kwargs)
+        if not isinstance(config, CapeConfig):
+            raise ValueError(
+                f"{pretrained_name_or_path}: expected a checkpoint of policy type 'cape', got type "
+                f"{config.type!r}"
+            )
+        return config
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return list(range(-self.history_length + 1, 1))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.max_demonstration_length))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> AdamConfig:
+        return AdamConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> None:
+        return None
+
+    def validate_features(self) -> None:
+        expected = {OBS_STATE: self.input_features, OBS_GOAL: self.input_features, ACTION: self.output_features}
+        for key, features in expected.items():
+            feature = (features or {}).get(key)
+            if feature is None:
+                raise ValueError(
+                    f"{key}: expected a feature of shape ({self.pose_dim},) in the dataset/env features, "
+                    f"got none (features: {sorted(features or {})})"
+                )
+            if tuple(feature.shape) != (self.pose_dim,):
+                raise ValueError(f"{key}: expected shape ({self.pose_dim},), got {tuple(feature.shape)}")
+        if self.output_features[ACTION].type is not FeatureType.ACTION:
+            raise ValueError(f"{ACTION}: expected feature type ACTION, got {self.output_features[ACTION].type}")

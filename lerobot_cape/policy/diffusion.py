@@ -1,0 +1,151 @@
+"""The DDPM over trajectories: variance schedule, forward process, posterior mean, and Algorithm 1.
+
+Written here instead of using diffusers' schedulers because Algorithm 1 needs to start at an intermediate
+noise level and to insert a guidance step between the posterior mean and the noise, which those
+schedulers do not expose.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+
+def exponential_beta_schedule(num_diffusion_steps: int, beta_start: float, beta_end: float) -> Tensor:
+    """MPD's exponential variance schedule: beta grows geometrically from beta_start to beta_end."""
+    x = torch.linspace(0, num_diffusion_steps, num_diffusion_steps, dtype=torch.float64)
+    rate = math.log(beta_end / beta_start) / num_diffusion_steps
+    return beta_start * torch.exp(rate * x)
+
+
+class DiffusionSchedule(nn.Module):
+    """(alpha_t, alpha_bar_t, sigma_t) for t = 1..T, as buffers indexed by t (entry 0 is t = 0).
+
+    sigma_t^2 is the DDPM posterior variance beta_t (1 - alpha_bar_{t-1}) / (1 - alpha_bar_t), so sigma_1 = 0.
+    The buffers are not persistent: they follow the config, not the checkpoint.
+    """
+
+    def __init__(self, num_diffusion_steps: int, beta_start: float, beta_end: float, max_beta: float):
+        super().__init__()
+        self.num_diffusion_steps = num_diffusion_steps
+        betas = exponential_beta_schedule(num_diffusion_steps, beta_start, beta_end).clamp(max=max_beta)
+        betas = torch.cat([torch.zeros(1, dtype=torch.float64), betas])
+        alphas = 1.0 - betas
+        alphas_bar = torch.cumprod(alphas, dim=0)
+        alphas_bar_prev = torch.cat([torch.ones(1, dtype=torch.float64), alphas_bar[:-1]])
+        posterior_variance = betas * (1.0 - alphas_bar_prev) / (1.0 - alphas_bar).clamp(min=1e-20)
+        buffers = {
+            "betas": betas,
+            "alphas": alphas,
+            "alphas_bar": alphas_bar,
+            "alphas_bar_prev": alphas_bar_prev,
+            "sigmas": posterior_variance.sqrt(),
+            # Coefficients of the posterior mean, precomputed: planning is latency-bound at batch 1.
+            "sqrt_alphas_bar": alphas_bar.sqrt(),
+            "sqrt_one_minus_alphas_bar": (1.0 - alphas_bar).sqrt(),
+            "coef_tau_0": betas * alphas_bar_prev.sqrt() / (1.0 - alphas_bar).clamp(min=1e-20),
+            "coef_tau_t": (1.0 - alphas_bar_prev) * alphas.sqrt() / (1.0 - alphas_bar).clamp(min=1e-20),
+        }
+        for name, value in buffers.items():
+            self.register_buffer(name, value.float(), persistent=False)
+
+    def q_sample(self, tau_0: Tensor, t: Tensor | int, noise: Tensor) -> Tensor:
+        """Forward process q(tau_t | tau_0) = N(sqrt(alpha_bar_t) tau_0, (1 - alpha_bar_t) I)."""
+        signal = self._at(self.sqrt_alphas_bar, t, tau_0)
+        return signal * tau_0 + self._at(self.sqrt_one_minus_alphas_bar, t, tau_0) * noise
+
+    def posterior_mean(self, tau_t: Tensor, t: int, epsilon: Tensor, clip_denoised: bool) -> Tensor:
+        """mu_t of the paper's Background equation, written through the implied clean trajectory.
+
+        Without clipping this equals 1/sqrt(alpha_t) (tau_t - (1-alpha_t)/sqrt(1-alpha_bar_t) eps); with
+        clipping (MPD's default) the implied tau_0 is first clipped to the normalised data range [-1, 1],
+        which keeps the first steps (alpha_T close to 0) bounded.
+        """
+        tau_0 = (tau_t - self.sqrt_one_minus_alphas_bar[t] * epsilon) / self.sqrt_alphas_bar[t]
+        if clip_denoised:
+            tau_0 = tau_0.clamp(-1.0, 1.0)
+        return self.coef_tau_0[t] * tau_0 + self.coef_tau_t[t] * tau_t
+
+    @staticmethod
+    def _at(values: Tensor, t: Tensor | int, like: Tensor) -> Tensor:
+        if isinstance(t, int):
+            return values[t]
+        return values[t].view(-1, *([1] * (like.dim() - 1)))
+
+
+@dataclass
+class TaskContext:
+    """The task context O in the normalised space: start s_s, goal s_g, the last H states (oldest first)."""
+
+    start: Tensor  # (B, d)
+    goal: Tensor  # (B, d)
+    history: Tensor  # (B, H, d)
+
+
+@dataclass
+class PointCloud:
+    """Obstacle points in metres, world frame, with a mask of the real ones (padding rows are ignored)."""
+
+    points: Tensor  # (B, P, 3)
+    mask: Tensor  # (B, P) bool
+
+
+EpsModel = Callable[[Tensor, int, TaskContext], Tensor]
+GuidanceCost = Callable[[Tensor, PointCloud], Tensor]
+
+
+def clamp_boundary(tau: Tensor, start: Tensor, goal: Tensor | None) -> Tensor:
+    """Enforce the boundary constraints: tau[0] = s_s and, unless `goal` is None, tau[N-1] = s_g."""
+    tau = tau.clone()
+    tau[:, 0] = start
+    if goal is not None:
+        tau[:, -1] = goal
+    return tau
+
+
+def guidance_gradient(mu: Tensor, cost: GuidanceCost, point_cloud: PointCloud) -> Tensor:
+    """grad of the cost at tau_{t-1} = mu_t w.r.t. the normalised trajectory, by autograd."""
+    # lerobot-eval calls select_action under torch.inference_mode, where autograd is off entirely.
+    with torch.inference_mode(False), torch.enable_grad():
+        tau = mu.detach().clone().requires_grad_(True)
+        # Tensors made under inference mode cannot be saved for backward: work on copies.
+        cloud = PointCloud(points=point_cloud.points.clone(), mask=point_cloud.mask.clone())
+        (gradient,) = torch.autograd.grad(cost(tau, cloud).sum(), tau)
+    return gradient
+
+
+def guided_denoising(
+    tau_t: Tensor,
+    t: int,
+    chi: int,
+    context: TaskContext,
+    eps_model: EpsModel,
+    point_cloud: PointCloud,
+    cost: GuidanceCost,
+    guidance_scale: float,
+    schedule: DiffusionSchedule,
+    clamp_goal: bool = True,
+    clip_denoised: bool = True,
+) -> Tensor:
+    """Algorithm 1 (Guided Denoising for Motion Planning): tau_t at noise level t -> tau_0.
+
+    `clamp_goal=False` clamps the start only (the DP+Guidance baseline, where the goal is conditioning).
+    """
+    goal = context.goal if clamp_goal else None
+    tau = clamp_boundary(tau_t, context.start, goal)  # Algorithm 2, line 4, for any starting level
+    for step in range(t, 0, -1):
+        with torch.no_grad():
+            epsilon = eps_model(tau, step, context)
+        mu = schedule.posterior_mean(tau, step, epsilon, clip_denoised)  # line 2, the Background equation
+        noise = schedule.sigmas[step] * torch.randn_like(mu) if step > 1 else torch.zeros_like(mu)
+        if step <= chi and guidance_scale > 0:  # line 3
+            g = -guidance_scale * guidance_gradient(mu, cost, point_cloud)  # line 4
+            tau = mu + g + noise  # line 5, the guidance equation
+        else:
+            tau = mu + noise
+        tau = clamp_boundary(tau, context.start, goal)  # line 6
+    return tau

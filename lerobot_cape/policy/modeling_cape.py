@@ -1,0 +1,283 @@
+"""The `cape` policy: CAPE and its baselines as a LeRobot policy (paper: CAPE-paper.tex)."""
+
+from __future__ import annotations
+
+from collections import deque
+from importlib.resources import files
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from huggingface_hub import ModelCard, ModelCardData
+from huggingface_hub.constants import HF_HUB_OFFLINE
+from lerobot.policies.pretrained import PreTrainedPolicy, _build_card_context
+from torch import Tensor, nn
+
+from lerobot_cape.constants import ACTION, OBS_GOAL, OBS_STATE
+from lerobot_cape.policy.collision_cost import SphereCollisionCost
+from lerobot_cape.policy.configuration_cape import CapeConfig, require_cape_checkpoint
+from lerobot_cape.policy.diffusion import DiffusionSchedule, PointCloud, TaskContext
+from lerobot_cape.policy.inputs import (
+    validate_goal_differs_from_start,
+    validate_goal_in_workspace,
+    validate_observation,
+)
+from lerobot_cape.policy.planning import GuidedDenoiser, RecedingHorizonPlanner, initial_planning
+from lerobot_cape.policy.trajectory import build_training_trajectory
+from lerobot_cape.policy.unet import ContextEncoder, TemporalUNet
+
+# LeRobot's min-max normaliser replaces a zero range by this epsilon; the inverse here must match it.
+_MIN_MAX_EPS = 1e-8
+
+
+class CapePolicy(PreTrainedPolicy):
+    """CAPE (Algorithm 2) or one of its baselines, chosen by `config.planner`, over one diffusion model.
+
+    Rollout use (what the evaluation code reads):
+      - `select_action(batch)` -> (B, 9) next end-effector target in the normalised space (the
+        postprocessor unnormalises it).
+      - `reset()` forgets the plan (the CAPE prior) and the state history; `config.planner` and the other
+        inference settings are read again at every reset.
+      - `planned_trajectory()` -> the current plan (B, N, 9) in world units, or None before the first plan.
+      - `first_plan_wall_times`, `refinement_wall_times`: seconds per planning call (one batched pass of
+        Algorithm 1 over all environments). Re-plans of every planner count as refinements ("mpd" has
+        none). They accumulate across resets; clear them yourself.
+    """
+
+    config_class = CapeConfig
+    name = "cape"
+
+    def __init__(self, config: CapeConfig, dataset_stats: dict[str, dict[str, Tensor]] | None = None, **kwargs):
+        # kwargs: make_policy also passes `dataset_meta`, which CAPE does not need.
+        if not isinstance(config, CapeConfig):
+            raise ValueError(
+                f"config: expected a CapeConfig (policy type 'cape'), got {type(config).__name__} "
+                f"(policy type {getattr(config, 'type', '?')!r}); this checkpoint is not a CAPE policy"
+            )
+        super().__init__(config)
+        config.validate_features()
+        self.model = CapeModel(config, dataset_stats)
+        self.first_plan_wall_times: list[float] = []
+        self.refinement_wall_times: list[float] = []
+        self.reset()
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, **kwargs) -> CapePolicy:
+        """LeRobot's loader (config.json, model.safetensors), refusing a checkpoint of another policy type."""
+        require_cape_checkpoint(pretrained_name_or_path)
+        return super().from_pretrained(pretrained_name_or_path, **kwargs)
+
+    def get_optim_params(self):
+        return self.parameters()
+
+    def reset(self) -> None:
+        self._history: deque[Tensor] = deque(maxlen=self.config.history_length)
+        self._planner = RecedingHorizonPlanner(
+            method=self.config.planner,
+            denoiser=self.model.denoiser(),
+            horizon=self.config.horizon,
+            m=self.config.m,
+            delta=self.config.delta,
+            prior_resampling=self.config.prior_resampling,
+            first_plan_wall_times=self.first_plan_wall_times,
+            refinement_wall_times=self.refinement_wall_times,
+        )
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict | None]:
+        loss = self.model.compute_loss(batch)
+        if reduction == "none":
+            return loss, None
+        return loss.mean(), None
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """A fresh plan (waypoints 1..N-1, normalised) for the observation alone, without rollout state."""
+        context, point_cloud = self._observe(batch, history=None)
+        tau_0 = initial_planning(
+            self.model.denoiser(), context, point_cloud, self.config.horizon,
+            clamp_goal=self.config.planner != "dp_guidance",
+        )
+        return tau_0[:, 1:]
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        """The next end-effector target (B, 9), normalised; plans or refines when the prefix is used up.
+
+        `batch` (after the preprocessor): `observation.state` (B, 9), `observation.goal` (B, 9),
+        `observation.point_cloud` (B, P, 3) metres world frame, optional `observation.point_cloud_mask`
+        (B, P) (1 real, 0 padding; missing = all real; all zero = no guidance). Bad input raises a
+        ValueError; a goal equal to the start is checked when a task starts (the first plan after reset),
+        since a rollout that has reached its goal legitimately has state == goal.
+        """
+        context, point_cloud = self._observe(batch, history=self._history)
+        if self._planner.needs_first_plan:
+            validate_goal_differs_from_start(
+                self.model.unnormalize(context.start), self.model.unnormalize(context.goal)
+            )
+        return self._planner.next_target(context, point_cloud)
+
+    def planned_trajectory(self) -> Tensor | None:
+        """The current plan (B, N, 9) in world units (metres + 6-D rotation), None before the first plan."""
+        if self._planner.tau_0 is None:
+            return None
+        return self.model.unnormalize(self._planner.tau_0)
+
+    def _observe(self, batch: dict[str, Tensor], history: deque | None) -> tuple[TaskContext, PointCloud]:
+        state, goal, cloud, mask = validate_observation(batch, self.config.pose_dim)
+        if history is not None and self._planner.tau_0 is not None and len(state) != len(self._planner.tau_0):
+            raise ValueError(
+                f"{OBS_STATE}: expected batch size {len(self._planner.tau_0)} (the current plan's), got "
+                f"{len(state)}; call reset() between rollouts of different batch sizes"
+            )
+        dtype = self.model.action_min.dtype
+        state, goal, cloud = state.to(dtype), goal.to(dtype), cloud.to(dtype)
+        self.model.require_stats()
+        validate_goal_in_workspace(
+            self.model.unnormalize(goal), self.model.position_low, self.model.position_high,
+            self.config.workspace_margin,
+        )
+        if history is None:
+            history = deque([state] * self.config.history_length, maxlen=self.config.history_length)
+        elif not history:
+            # As in training, where LeRobot repeats the first frame of an episode for the missing past.
+            history.extend([state] * self.config.history_length)
+        else:
+            history.append(state)
+        context = TaskContext(start=state, goal=goal, history=torch.stack(list(history), dim=1))
+        return context, PointCloud(points=cloud, mask=mask)
+
+    def generate_model_card(
+        self,
+        dataset_repo_id: str,
+        model_type: str,
+        license: str | None,
+        tags: list[str] | None,
+        cfg=None,
+        dataset_meta=None,
+    ) -> ModelCard:
+        """LeRobot's model card plus a section naming the planner settings; validated online only."""
+        card_data = ModelCardData(
+            license=license or "apache-2.0",
+            library_name="lerobot",
+            pipeline_tag="robotics",
+            tags=sorted(set(tags or []).union({"robotics", "lerobot", model_type, "motion-planning"})),
+            model_name=model_type,
+            datasets=dataset_repo_id,
+        )
+        context = _build_card_context(cfg, dataset_meta, self.config.input_features, self.config.output_features)
+        context["policy_repo_id"] = self.config.repo_id
+        context["base_model"] = None
+        template = files("lerobot.templates").joinpath("lerobot_modelcard_template.md").read_text(encoding="utf-8")
+        card = ModelCard.from_template(card_data, template_str=template + self.planner_card_section(), **context)
+        if not HF_HUB_OFFLINE:
+            card.validate()
+        return card
+
+    def planner_card_section(self) -> str:
+        c = self.config
+        return (
+            "\n## CAPE planner settings\n\n"
+            "CAPE (context-aware diffusion policy via proximal mode expansion): a trajectory diffusion model "
+            "with collision-cost guidance and prior-seeded iterative refinement. One checkpoint runs four "
+            "planners, selected with `--policy.planner` (cape, mpd, mpd_refine, dp_guidance).\n\n"
+            f"| setting | value |\n|---|---|\n"
+            f"| planner | `{c.planner}` |\n"
+            f"| trajectory length N | {c.horizon} |\n"
+            f"| history length H | {c.history_length} |\n"
+            f"| diffusion steps T | {c.num_diffusion_steps} (exponential variance schedule, epsilon prediction) |\n"
+            f"| intermediate noise level delta | {c.delta} |\n"
+            f"| prior resampling | `{c.prior_resampling}` |\n"
+            f"| prefix length m | {c.m} |\n"
+            f"| guidance scale lambda | {c.guidance_scale} |\n"
+            f"| guidance start step chi | {c.chi} |\n"
+            f"| collision sphere radius | {c.sphere_radius} m |\n"
+            f"| safety margin | {c.safety_margin} m |\n"
+        )
+
+
+class CapeModel(nn.Module):
+    """epsilon_theta with its diffusion schedule, the DDPM loss, and the normalisation it needs for the cost.
+
+    The action statistics (min, max) are persistent buffers so a checkpoint carries what the collision cost
+    needs to work in metres; they are infinite until dataset statistics or a checkpoint provide them.
+    """
+
+    def __init__(self, config: CapeConfig, dataset_stats: dict[str, dict[str, Tensor]] | None = None):
+        super().__init__()
+        self.config = config
+        self.context_encoder = ContextEncoder(config.pose_dim, config.history_length, config.context_dim)
+        self.unet = TemporalUNet(
+            pose_dim=config.pose_dim,
+            base_dim=config.unet_base_dim,
+            dim_mults=config.unet_dim_mults,
+            kernel_size=config.unet_kernel_size,
+            context_dim=config.context_dim,
+            heads=config.attention_heads,
+            step_dim=config.time_embed_dim,
+        )
+        self.schedule = DiffusionSchedule(
+            config.num_diffusion_steps, config.beta_start, config.beta_end, config.max_beta
+        )
+        self.register_buffer("action_min", torch.full((config.pose_dim,), torch.inf))
+        self.register_buffer("action_max", torch.full((config.pose_dim,), torch.inf))
+        if dataset_stats is not None and ACTION in dataset_stats:
+            self.action_min.copy_(torch.as_tensor(dataset_stats[ACTION]["min"], dtype=torch.float32).flatten())
+            self.action_max.copy_(torch.as_tensor(dataset_stats[ACTION]["max"], dtype=torch.float32).flatten())
+        self.collision_cost = SphereCollisionCost(
+            config.sphere_radius, config.safety_margin, positions_in_metres=self.positions_in_metres
+        )
+
+    @property
+    def position_low(self) -> Tensor:
+        return self.action_min[:3]
+
+    @property
+    def position_high(self) -> Tensor:
+        return self.action_max[:3]
+
+    def require_stats(self) -> None:
+        if not (torch.isfinite(self.action_min).all() and torch.isfinite(self.action_max).all()):
+            raise ValueError(
+                "action_min/action_max: expected the dataset's action statistics (from dataset_stats or a "
+                "checkpoint), got none: build the policy with dataset_stats or load it with from_pretrained"
+            )
+
+    def unnormalize(self, tau: Tensor) -> Tensor:
+        """Inverse of LeRobot's MIN_MAX normalisation with the action statistics, differentiable."""
+        span = self.action_max - self.action_min
+        span = torch.where(span == 0, torch.full_like(span, _MIN_MAX_EPS), span)
+        return (tau + 1.0) / 2.0 * span + self.action_min
+
+    def positions_in_metres(self, tau: Tensor) -> Tensor:
+        return self.unnormalize(tau)[..., :3]
+
+    def eps(self, tau: Tensor, t: int | Tensor, context: TaskContext) -> Tensor:
+        """epsilon_theta(tau_t | t, O)."""
+        if isinstance(t, int):
+            t = torch.full((tau.shape[0],), t, device=tau.device, dtype=torch.long)
+        tokens = self.context_encoder(context.start, context.goal, context.history)
+        return self.unet(tau, t, tokens)
+
+    def denoiser(self) -> GuidedDenoiser:
+        c = self.config
+        return GuidedDenoiser(
+            eps_model=self.eps, cost=self.collision_cost, schedule=self.schedule, chi=c.chi,
+            guidance_scale=c.guidance_scale, clip_denoised=c.clip_denoised,
+        )
+
+    def compute_loss(self, batch: dict[str, Tensor]) -> Tensor:
+        """Per-sample DDPM epsilon loss ||eps - eps_theta(tau_t, t, O)||^2 on the normalised trajectory."""
+        for key in (OBS_STATE, OBS_GOAL):
+            if batch[key].dim() != 3:
+                raise ValueError(
+                    f"{key}: expected a history (B, H, {self.config.pose_dim}) from observation_delta_indices, "
+                    f"got shape {tuple(batch[key].shape)}"
+                )
+        history = batch[OBS_STATE]
+        start, goal = history[:, -1], batch[OBS_GOAL][:, -1]
+        action_is_pad = batch.get(f"{ACTION}_is_pad", torch.zeros(batch[ACTION].shape[:2], dtype=torch.bool))
+        tau_0 = build_training_trajectory(start, batch[ACTION], action_is_pad.to(start.device), self.config.horizon)
+        t = torch.randint(1, self.config.num_diffusion_steps + 1, (tau_0.shape[0],), device=tau_0.device)
+        noise = torch.randn_like(tau_0)
+        tau_t = self.schedule.q_sample(tau_0, t, noise)
+        predicted = self.eps(tau_t, t, TaskContext(start=start, goal=goal, history=history))
+        return F.mse_loss(predicted, noise, reduction="none").mean(dim=(1, 2))

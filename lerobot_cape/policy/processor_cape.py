@@ -1,0 +1,100 @@
+"""Pre/post-processing of the `cape` policy: LeRobot's steps, with state, goal and action in one space."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
+from lerobot.processor import (
+    AddBatchDimensionProcessorStep,
+    DeviceProcessorStep,
+    NormalizerProcessorStep,
+    ObservationProcessorStep,
+    PolicyAction,
+    PolicyProcessorPipeline,
+    RenameObservationsProcessorStep,
+    UnnormalizerProcessorStep,
+)
+from lerobot.processor.factory import make_policy_processor_pipelines
+
+from lerobot_cape.constants import ACTION, OBS_GOAL, OBS_STATE
+from lerobot_cape.policy.configuration_cape import CapeConfig
+
+
+def shared_pose_stats(dataset_stats: dict[str, dict[str, Any]] | None) -> dict[str, dict[str, Any]] | None:
+    """The action's statistics for `observation.state`, `observation.goal` and `action` alike.
+
+    One normalised space for all three poses keeps the start/goal clamping of the plan consistent (a
+    state normalised with its own statistics would not be the same point as the equal action).
+    """
+    if dataset_stats is None:
+        return None
+    if ACTION not in dataset_stats:
+        raise ValueError(f"dataset_stats: expected statistics for {ACTION!r}, got keys {sorted(dataset_stats)}")
+    return {key: dict(dataset_stats[ACTION]) for key in (OBS_STATE, OBS_GOAL, ACTION)}
+
+
+# Not in LeRobot's step registry on purpose: the pipeline then records the class path, which
+# PolicyProcessorPipeline.from_pretrained imports, so a saved pipeline loads without importing this first.
+@dataclass
+class PoseWidthCheckStep(ObservationProcessorStep):
+    """Rejects a state or goal whose last dimension is not the pose width, before normalisation would fail
+    with a bare broadcasting error. Training batches (B, H, 9) and rollout batches (B, 9) both pass."""
+
+    pose_dim: int = 9
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        for key in (OBS_STATE, OBS_GOAL):
+            value = observation.get(key)
+            if value is not None and (value.ndim == 0 or value.shape[-1] != self.pose_dim):
+                raise ValueError(
+                    f"{key}: expected shape (..., {self.pose_dim}) (a 9-D pose: position + 6-D rotation), "
+                    f"got {tuple(value.shape)}"
+                )
+        return observation
+
+    def get_config(self) -> dict[str, Any]:
+        return {"pose_dim": self.pose_dim}
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        return features
+
+
+def make_cape_pre_post_processors(
+    config: CapeConfig,
+    dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
+) -> tuple[
+    PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+    PolicyProcessorPipeline[PolicyAction, PolicyAction],
+]:
+    """Rename -> pose width check -> batch -> device -> normalise (poses only); unnormalise (action) -> cpu.
+
+    Only the three 9-D poses are normalised (min-max with the action statistics); the point cloud and its
+    mask pass through in metres whatever feature type the environment gives them.
+    """
+    pose = PolicyFeature(type=FeatureType.STATE, shape=(config.pose_dim,))
+    action = PolicyFeature(type=FeatureType.ACTION, shape=(config.pose_dim,))
+    stats = shared_pose_stats(dataset_stats)
+    return make_policy_processor_pipelines(
+        input_steps=[
+            RenameObservationsProcessorStep(rename_map={}),
+            PoseWidthCheckStep(pose_dim=config.pose_dim),
+            AddBatchDimensionProcessorStep(),
+            DeviceProcessorStep(device=config.device),
+            NormalizerProcessorStep(
+                features={OBS_STATE: pose, OBS_GOAL: pose, ACTION: action},
+                norm_map=config.normalization_mapping,
+                stats=stats,
+            ),
+        ],
+        output_steps=[
+            UnnormalizerProcessorStep(
+                features={ACTION: action}, norm_map=config.normalization_mapping, stats=stats
+            ),
+            DeviceProcessorStep(device="cpu"),
+        ],
+    )

@@ -1,0 +1,158 @@
+"""epsilon_theta: a 1-D temporal U-Net over the (N, d) trajectory, cross-attending to the task context."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor, nn
+
+
+class SinusoidalStepEmbedding(nn.Module):
+    """Transformer-style sinusoidal embedding of the diffusion step t."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        half = dim // 2
+        frequencies = torch.exp(-math.log(10_000) * torch.arange(half, dtype=torch.float32) / max(half - 1, 1))
+        self.register_buffer("frequencies", frequencies, persistent=False)
+
+    def forward(self, t: Tensor) -> Tensor:
+        angles = t.float().unsqueeze(-1) * self.frequencies
+        return torch.cat([angles.sin(), angles.cos()], dim=-1)
+
+
+def _group_norm(channels: int) -> nn.GroupNorm:
+    return nn.GroupNorm(math.gcd(8, channels), channels)
+
+
+class ResidualTemporalBlock(nn.Module):
+    """Two temporal convolutions with the step embedding added in between, and a residual connection."""
+
+    def __init__(self, in_channels: int, out_channels: int, step_dim: int, kernel_size: int):
+        super().__init__()
+        padding = kernel_size // 2
+        self.conv_in = nn.Sequential(
+            nn.Conv1d(in_channels, out_channels, kernel_size, padding=padding), _group_norm(out_channels), nn.Mish()
+        )
+        self.conv_out = nn.Sequential(
+            nn.Conv1d(out_channels, out_channels, kernel_size, padding=padding),
+            _group_norm(out_channels),
+            nn.Mish(),
+        )
+        self.step_projection = nn.Linear(step_dim, out_channels)
+        self.residual = nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
+
+    def forward(self, x: Tensor, step_embedding: Tensor) -> Tensor:
+        h = self.conv_in(x) + self.step_projection(step_embedding).unsqueeze(-1)
+        return self.conv_out(h) + self.residual(x)
+
+
+class ContextCrossAttention(nn.Module):
+    """The waypoint features (queries) attend to the context tokens (keys and values); residual.
+
+    Written with `scaled_dot_product_attention` rather than `nn.MultiheadAttention`, whose CPU path for
+    distinct key/value widths costs about twice as much per call at these sizes.
+    """
+
+    def __init__(self, channels: int, context_dim: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.norm = nn.LayerNorm(channels)
+        self.to_query = nn.Linear(channels, channels)
+        self.to_key_value = nn.Linear(context_dim, 2 * channels)
+        self.to_out = nn.Linear(channels, channels)
+
+    def forward(self, x: Tensor, context_tokens: Tensor) -> Tensor:
+        batch, channels, length = x.shape
+        query = self.to_query(self.norm(x.transpose(1, 2)))
+        key, value = self.to_key_value(context_tokens).chunk(2, dim=-1)
+        query, key, value = (
+            tensor.view(batch, -1, self.heads, channels // self.heads).transpose(1, 2)
+            for tensor in (query, key, value)
+        )
+        attended = F.scaled_dot_product_attention(query, key, value)
+        attended = self.to_out(attended.transpose(1, 2).reshape(batch, length, channels))
+        return x + attended.transpose(1, 2)
+
+
+class ContextEncoder(nn.Module):
+    """Embeds O = (start, goal, H past states) as H + 2 tokens, each with a learned slot embedding."""
+
+    def __init__(self, pose_dim: int, history_length: int, context_dim: int):
+        super().__init__()
+        self.pose_projection = nn.Sequential(
+            nn.Linear(pose_dim, context_dim), nn.Mish(), nn.Linear(context_dim, context_dim)
+        )
+        self.slot_embedding = nn.Parameter(torch.randn(history_length + 2, context_dim) * 0.02)
+
+    def forward(self, start: Tensor, goal: Tensor, history: Tensor) -> Tensor:
+        poses = torch.cat([start.unsqueeze(1), goal.unsqueeze(1), history], dim=1)
+        return self.pose_projection(poses) + self.slot_embedding
+
+
+class TemporalUNet(nn.Module):
+    """(tau_t (B, N, d), t (B,), context tokens (B, H+2, c)) -> predicted epsilon (B, N, d)."""
+
+    def __init__(
+        self,
+        pose_dim: int,
+        base_dim: int,
+        dim_mults: tuple[int, ...],
+        kernel_size: int,
+        context_dim: int,
+        heads: int,
+        step_dim: int,
+    ):
+        super().__init__()
+        dims = [base_dim * mult for mult in dim_mults]
+        self.step_embedding = nn.Sequential(
+            SinusoidalStepEmbedding(step_dim), nn.Linear(step_dim, step_dim * 2), nn.Mish(),
+            nn.Linear(step_dim * 2, step_dim),
+        )
+        self.input_projection = nn.Conv1d(pose_dim, dims[0], kernel_size, padding=kernel_size // 2)
+
+        self.down = nn.ModuleList()
+        for level, dim in enumerate(dims):
+            previous = dims[max(level - 1, 0)]
+            is_last = level == len(dims) - 1
+            self.down.append(
+                nn.ModuleList([
+                    ResidualTemporalBlock(previous, dim, step_dim, kernel_size),
+                    ContextCrossAttention(dim, context_dim, heads),
+                    nn.Identity() if is_last else nn.Conv1d(dim, dim, 3, stride=2, padding=1),
+                ])
+            )
+        self.mid_block = ResidualTemporalBlock(dims[-1], dims[-1], step_dim, kernel_size)
+        self.mid_attention = ContextCrossAttention(dims[-1], context_dim, heads)
+
+        self.up = nn.ModuleList()
+        for level in range(len(dims) - 1, 0, -1):
+            self.up.append(
+                nn.ModuleList([
+                    ResidualTemporalBlock(dims[level] * 2, dims[level - 1], step_dim, kernel_size),
+                    ContextCrossAttention(dims[level - 1], context_dim, heads),
+                    nn.ConvTranspose1d(dims[level - 1], dims[level - 1], 4, stride=2, padding=1),
+                ])
+            )
+        self.output = nn.Sequential(
+            ResidualTemporalBlock(dims[0] * 2, dims[0], step_dim, kernel_size),
+            nn.Conv1d(dims[0], pose_dim, 1),
+        )
+
+    def forward(self, tau: Tensor, t: Tensor, context_tokens: Tensor) -> Tensor:
+        step = self.step_embedding(t)
+        x = self.input_projection(tau.transpose(1, 2))
+        skips = []
+        for block, attention, downsample in self.down:
+            x = attention(block(x, step), context_tokens)
+            skips.append(x)
+            x = downsample(x)
+        x = self.mid_attention(self.mid_block(x, step), context_tokens)
+        for block, attention, upsample in self.up:
+            x = attention(block(torch.cat([x, skips.pop()], dim=1), step), context_tokens)
+            x = upsample(x)
+        final_block, projection = self.output
+        x = projection(final_block(torch.cat([x, skips.pop()], dim=1), step))
+        return x.transpose(1, 2)

@@ -1,0 +1,60 @@
+"""The collision cost: sum over waypoints of max(0, r + eps - d(p)), in metres, ignoring masked points."""
+
+import torch
+
+from lerobot_cape.policy.collision_cost import SphereCollisionCost
+from lerobot_cape.policy.diffusion import PointCloud
+
+
+def _cost() -> SphereCollisionCost:
+    return SphereCollisionCost(sphere_radius=0.08, safety_margin=0.06, positions_in_metres=lambda tau: tau[..., :3])
+
+
+def _trajectory(*positions) -> torch.Tensor:
+    tau = torch.zeros(1, len(positions), 9)
+    tau[0, :, :3] = torch.tensor(positions)
+    return tau
+
+
+def _cloud(*points, mask=None) -> PointCloud:
+    points = torch.tensor([points], dtype=torch.float32)
+    mask = torch.ones(points.shape[:2], dtype=torch.bool) if mask is None else torch.tensor([mask])
+    return PointCloud(points, mask)
+
+
+def test_cost_is_the_penetration_of_the_safety_sphere_summed_over_waypoints():
+    tau = _trajectory([0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [1.0, 0.0, 0.0])
+    cost = _cost()(tau, _cloud([0.0, 0.0, 0.0]))
+    torch.testing.assert_close(cost, torch.tensor([0.14 + 0.04]))
+
+
+def test_masked_points_are_ignored():
+    tau = _trajectory([0.0, 0.0, 0.0])
+    cost = _cost()(tau, _cloud([0.0, 0.0, 0.0], [5.0, 5.0, 5.0], mask=[False, True]))
+    torch.testing.assert_close(cost, torch.tensor([0.0]))
+
+
+def test_empty_cloud_costs_nothing_and_gives_no_gradient():
+    tau = _trajectory([0.0, 0.0, 0.0]).requires_grad_(True)
+    for cloud in (_cloud([0.0, 0.0, 0.0], mask=[False]), PointCloud(torch.zeros(1, 0, 3), torch.zeros(1, 0, dtype=torch.bool))):
+        cost = _cost()(tau, cloud)
+        (gradient,) = torch.autograd.grad(cost.sum(), tau)
+        assert cost.item() == 0.0
+        assert torch.count_nonzero(gradient) == 0
+
+
+def test_cost_gradient_points_towards_the_obstacle_so_descending_it_moves_away():
+    tau = _trajectory([0.05, 0.0, 0.0]).requires_grad_(True)
+    cost = _cost()(tau, _cloud([0.0, 0.0, 0.0], [2.0, 0.0, 0.0]))
+    (gradient,) = torch.autograd.grad(cost.sum(), tau)
+    torch.testing.assert_close(gradient[0, 0, :3], torch.tensor([-1.0, 0.0, 0.0]))
+
+
+def test_thousands_of_points_are_handled_per_batch_element():
+    generator = torch.Generator().manual_seed(0)
+    points = torch.rand(2, 4096, 3, generator=generator)
+    mask = torch.ones(2, 4096, dtype=torch.bool)
+    mask[1] = False
+    tau = torch.rand(2, 32, 9, generator=generator)
+    cost = _cost()(tau, PointCloud(points, mask))
+    assert cost[0] > 0 and cost[1] == 0
