@@ -8,7 +8,7 @@ Feature names the policy expects (all float32, shape (9,), one row per frame at 
 A pose is [x, y, z] in metres in the world frame (tabletop surface at z = 0, robot base at the
 origin facing +x) followed by the first two columns of the rotation matrix (`POSE_NAMES`).
 Consecutive waypoints are `WAYPOINT_SPACING` = 0.025 m of TCP path apart (~0.25 m/s at 10 Hz), at
-most `MAX_FRAMES` = 96 frames per episode; the last one lies on the goal.
+most `MAX_FRAMES` = 48 frames per episode; the last one lies on the goal.
 
 API
 ---
@@ -46,7 +46,7 @@ from lerobot_cape.rotations import (
 
 FPS = 10
 WAYPOINT_SPACING = 0.025
-MAX_FRAMES = 96
+MAX_FRAMES = 48
 POSE_NAMES = ["x", "y", "z", "r11", "r21", "r31", "r12", "r22", "r32"]
 DEFAULT_REPO_ID = "local/cape_panda_rrt"
 

@@ -57,9 +57,9 @@ class CapeConfig(PreTrainedConfig):
 
     Planners (`planner`), all using the same network and the same guidance (Algorithm 1):
       - "cape": Algorithm 2. A first plan from Gaussian noise with T guided denoising steps; its waypoints
-        1..m are executed (waypoint 0 is the current state); before every next prefix the unexecuted rest
-        is linearly interpolated by index, together with the current state and the goal, to `horizon`
-        waypoints (or end-padded, see `prior_resampling`), noised to level `delta` with the forward process
+        1..m are executed (waypoint 0 is the current state); before every next prefix the unexecuted rest,
+        between the current state and the goal, is brought back to `horizon` waypoints (end-padded with
+        the goal by default, see `prior_resampling`), noised to level `delta` with the forward process
         q(tau_delta | tau_0), and denoised from `delta` with the current point cloud and context (delta
         network passes per refinement).
       - "mpd": Motion Planning Diffusion (Carvalho et al.). One guided plan from noise at the start of the
@@ -75,7 +75,11 @@ class CapeConfig(PreTrainedConfig):
         pose_dim: d, size of one waypoint: position (3, metres) + 6-D rotation (first two columns of R).
         history_length: H, number of past end-effector states (current included) in the task context.
         max_demonstration_length: frames of the longest demonstration; the action window per training
-            sample (`action_delta_indices`). The contract's datasets have at most 96 frames.
+            sample (`action_delta_indices`). `cape-make-dataset` writes at most 48 frames an episode; a
+            dataset with a longer episode is refused at policy creation (raise this field to fit it).
+        starts_per_sample: k, training trajectories drawn from one loaded sample: its own frame and k - 1
+            random later start points along the same window (the paper's start-point augmentation).
+            The effective batch is `batch_size * k`; loading, not the network, bounds CPU training.
         num_diffusion_steps: T, diffusion steps of the DDPM (noise levels 1..T).
         beta_start: first beta of the exponential variance schedule (MPD's `exponential_beta_schedule`).
         beta_end: last beta of that schedule before clipping; betas are clipped to `max_beta` so that
@@ -95,9 +99,11 @@ class CapeConfig(PreTrainedConfig):
             Overridable at evaluation: `lerobot-eval --policy.path=... --policy.planner=mpd`.
         delta: intermediate noise level of the CAPE prior (network passes per refinement), 1 <= delta <= T.
         prior_resampling: how the CAPE prior (current state, unexecuted rest, goal: N - m points) is made N
-            waypoints again. "interpolate": the paper's LinearInterpolate, stretched by index (the waypoint
-            spacing shrinks by (N-1-m)/(N-1) at every refinement, so the approach to the goal slows down
-            geometrically); "pad": the training normalisation, end-padded with the goal (spacing kept).
+            waypoints again. "pad" (default): the paper's fixed-length normalisation of trajectories, which
+            end-pads a sequence shorter than N with its goal (the rest always is shorter), so the waypoint
+            spacing the plan learned is kept; "interpolate": LinearInterpolate read as a stretch by index,
+            which shrinks the spacing by (N-1-m)/(N-1) at every refinement, so the approach to the goal
+            slows down geometrically (measured: it stalls short of the goal).
         m: trajectory prefix length, waypoints executed between two (re)plans.
         guidance_scale: lambda, strength of the collision-cost gradient step.
         chi: guidance start step; guidance is applied at denoising steps t <= chi.
@@ -117,7 +123,8 @@ class CapeConfig(PreTrainedConfig):
     horizon: int = 32
     pose_dim: int = POSE_DIM
     history_length: int = 8
-    max_demonstration_length: int = 96
+    max_demonstration_length: int = 48
+    starts_per_sample: int = 4
 
     num_diffusion_steps: int = 25
     beta_start: float = 1e-4
@@ -134,7 +141,7 @@ class CapeConfig(PreTrainedConfig):
 
     planner: str = "cape"
     delta: int = 2
-    prior_resampling: str = "interpolate"
+    prior_resampling: str = "pad"
     m: int = 2
     guidance_scale: float = 0.2
     chi: int = 5
@@ -174,6 +181,8 @@ class CapeConfig(PreTrainedConfig):
             raise ValueError(f"chi: expected 0 <= chi <= {self.num_diffusion_steps}, got {self.chi}")
         if self.guidance_scale < 0:
             raise ValueError(f"guidance_scale: expected lambda >= 0, got {self.guidance_scale}")
+        if self.starts_per_sample < 1:
+            raise ValueError(f"starts_per_sample: expected >= 1, got {self.starts_per_sample}")
         if self.history_length < 1:
             raise ValueError(f"history_length: expected >= 1, got {self.history_length}")
         downsampling = 2 ** (len(self.unet_dim_mults) - 1)

@@ -22,7 +22,7 @@ from lerobot_cape.policy.inputs import (
     validate_observation,
 )
 from lerobot_cape.policy.planning import GuidedDenoiser, RecedingHorizonPlanner, initial_planning
-from lerobot_cape.policy.trajectory import build_training_trajectory
+from lerobot_cape.policy.trajectory import sample_start_points
 from lerobot_cape.policy.unet import ContextEncoder, TemporalUNet
 
 # LeRobot's min-max normaliser replaces a zero range by this epsilon; the inverse here must match it.
@@ -47,7 +47,6 @@ class CapePolicy(PreTrainedPolicy):
     name = "cape"
 
     def __init__(self, config: CapeConfig, dataset_stats: dict[str, dict[str, Tensor]] | None = None, **kwargs):
-        # kwargs: make_policy also passes `dataset_meta`, which CAPE does not need.
         if not isinstance(config, CapeConfig):
             raise ValueError(
                 f"config: expected a CapeConfig (policy type 'cape'), got {type(config).__name__} "
@@ -55,6 +54,7 @@ class CapePolicy(PreTrainedPolicy):
             )
         super().__init__(config)
         config.validate_features()
+        _require_episodes_fit_window(kwargs.get("dataset_meta"), config.max_demonstration_length)
         self.model = CapeModel(config, dataset_stats)
         self.first_plan_wall_times: list[float] = []
         self.refinement_wall_times: list[float] = []
@@ -194,6 +194,19 @@ class CapePolicy(PreTrainedPolicy):
         )
 
 
+def _require_episodes_fit_window(dataset_meta, max_demonstration_length: int) -> None:
+    """A training window shorter than an episode would cut the goal off its trajectories."""
+    episodes = getattr(dataset_meta, "episodes", None)
+    if episodes is None or "length" not in episodes.column_names:
+        return
+    longest = max(episodes["length"])
+    if longest > max_demonstration_length:
+        raise ValueError(
+            f"max_demonstration_length: expected at least the longest episode of the dataset ({longest} "
+            f"frames), got {max_demonstration_length}; pass --policy.max_demonstration_length={longest}"
+        )
+
+
 class CapeModel(nn.Module):
     """epsilon_theta with its diffusion schedule, the DDPM loss, and the normalisation it needs for the cost.
 
@@ -272,12 +285,14 @@ class CapeModel(nn.Module):
                     f"{key}: expected a history (B, H, {self.config.pose_dim}) from observation_delta_indices, "
                     f"got shape {tuple(batch[key].shape)}"
                 )
-        history = batch[OBS_STATE]
-        start, goal = history[:, -1], batch[OBS_GOAL][:, -1]
         action_is_pad = batch.get(f"{ACTION}_is_pad", torch.zeros(batch[ACTION].shape[:2], dtype=torch.bool))
-        tau_0 = build_training_trajectory(start, batch[ACTION], action_is_pad.to(start.device), self.config.horizon)
+        k = self.config.starts_per_sample
+        start, history, tau_0 = sample_start_points(
+            batch[OBS_STATE], batch[ACTION], action_is_pad.to(batch[ACTION].device), k, self.config.horizon
+        )
+        goal = batch[OBS_GOAL][:, -1].repeat_interleave(k, dim=0)
         t = torch.randint(1, self.config.num_diffusion_steps + 1, (tau_0.shape[0],), device=tau_0.device)
         noise = torch.randn_like(tau_0)
         tau_t = self.schedule.q_sample(tau_0, t, noise)
         predicted = self.eps(tau_t, t, TaskContext(start=start, goal=goal, history=history))
-        return F.mse_loss(predicted, noise, reduction="none").mean(dim=(1, 2))
+        return F.mse_loss(predicted, noise, reduction="none").mean(dim=(1, 2)).view(-1, k).mean(dim=1)

@@ -62,3 +62,38 @@ def build_training_trajectory(state: Tensor, actions: Tensor, action_is_pad: Ten
     points = torch.cat([state.unsqueeze(1), actions], dim=1)
     lengths = 1 + (~action_is_pad.bool()).sum(dim=1)
     return resample_to_horizon(points, lengths, horizon)
+
+
+def sample_start_points(
+    history: Tensor, actions: Tensor, action_is_pad: Tensor, starts_per_sample: int, horizon: int
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The paper's start-point augmentation: `starts_per_sample` random start points per loaded window.
+
+    One dataset sample already is a start point (its frame) with the state history before it and the
+    rest of its demonstration after it. Every later waypoint of that rest is a start point too, with its
+    own history inside the same window, so one loaded window yields several training trajectories. This
+    keeps LeRobot's per-frame loading (about 9 ms a frame on two cores) from bounding training.
+
+    Args:
+        history: (B, H, d) states up to the frame (the frame's state last; episode-start padding repeats
+            the first state, as the rollout history does).
+        actions: (B, L, d) the actions from the frame on; action_is_pad: (B, L).
+        starts_per_sample: k; the first of each item's k starts is the frame itself.
+        horizon: N.
+    Returns:
+        start (B*k, d), history (B*k, H, d), tau_0 (B*k, N, d), items repeated k times in order.
+    """
+    batch, history_length, dim = history.shape
+    sequence = torch.cat([history, actions], dim=1).repeat_interleave(starts_per_sample, dim=0)
+    remaining = (1 + (~action_is_pad.bool()).sum(dim=1)).repeat_interleave(starts_per_sample)
+    offset = (torch.rand(remaining.shape, device=history.device) * remaining).long().clamp(max=remaining - 1)
+    offset[::starts_per_sample] = 0
+    last = sequence.shape[1] - 1
+
+    def take(first: Tensor, count: int) -> Tensor:
+        index = (first.unsqueeze(1) + torch.arange(count, device=history.device)).clamp(max=last)
+        return sequence.gather(1, index.unsqueeze(-1).expand(-1, -1, dim))
+
+    shifted_history = take(offset, history_length)
+    rest = take(offset + history_length - 1, actions.shape[1] + 1)
+    return shifted_history[:, -1], shifted_history, resample_to_horizon(rest, remaining - offset, horizon)
