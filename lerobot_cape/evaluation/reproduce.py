@@ -77,8 +77,12 @@ def plan_jobs(config: dict) -> list[Job]:
 def _run(command: list[str], log_path: Path) -> None:
     """Runs a stage's command, echoing its output live and keeping a log."""
     print("$ " + " ".join(command), flush=True)
+    # One torch thread: on two cores a second thread slows the small network down (measured), and the
+    # data-loading worker needs the other core.
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
     with log_path.open("w") as log:
-        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+                                   env=env)
         for line in process.stdout:
             sys.stdout.write(line)
             log.write(line)
@@ -110,8 +114,8 @@ def train(config: dict, out: Path, dataset_root: Path) -> Path:
     # The CLI by module path, so a venv that is not activated still finds it.
     _run([sys.executable, "-m", "lerobot.scripts.lerobot_train", "--policy.type=cape", "--policy.device=cpu", "--policy.push_to_hub=false",
           f"--dataset.repo_id={DATASET_REPO_ID}", f"--dataset.root={dataset_root}", f"--steps={t['steps']}",
-          f"--batch_size={t['batch_size']}", f"--seed={t['seed']}", "--num_workers=0", "--wandb.enable=false",
-          f"--log_freq={t.get('log_freq', 100)}", f"--save_freq={t['steps']}", "--eval_freq=0",
+          f"--batch_size={t['batch_size']}", f"--seed={t['seed']}", f"--num_workers={t.get('num_workers', 1)}",
+          "--wandb.enable=false", f"--log_freq={t.get('log_freq', 100)}", f"--save_freq={t['steps']}",
           f"--output_dir={train_dir}", *flags], out / "train.log")
     return checkpoint
 

@@ -107,6 +107,8 @@ def run_job(policy_path: str | Path, job: Job, out_dir: Path, env_kwargs: dict |
 def _run_episode(env, policy, preprocessor, postprocessor, env_preprocessor, env_postprocessor,
                  job: Job, seed: int, render: bool):
     policy.reset()
+    # The policy's timing lists span its lifetime; this episode's entries are the ones added below.
+    first_plans_before, refinements_before = len(policy.first_plan_wall_times), len(policy.refinement_wall_times)
     observation, info = env.reset(seed=[seed], options={NEW_ROLLOUT_OPTION: True})
     frames = [env.call("render")[0]] if render else []
     positions = [observation[ENV_STATE][0, :3].copy()]
@@ -131,7 +133,7 @@ def _run_episode(env, policy, preprocessor, postprocessor, env_preprocessor, env
             positions.append(observation[ENV_STATE][0, :3].copy())
             continue
         # Same-step autoreset: `observation` already belongs to the next episode.
-        positions.append(np.asarray(info["final_obs"][ENV_STATE][0][:3]))
+        positions.append(np.asarray(info["final_obs"][0][ENV_STATE][:3]))
         outcome = str(_final_value(info, "outcome"))
         hand_collision = bool(_final_value(info, "hand_collision"))
         min_clearance = float(_final_value(info, "min_clearance"))
@@ -139,7 +141,8 @@ def _run_episode(env, policy, preprocessor, postprocessor, env_preprocessor, env
             outcome = "not_completed"
         break
     wall = time.perf_counter() - started
-    first_plan, refinements = policy.refinement_wall_times_by_kind()
+    first_plan = policy.first_plan_wall_times[first_plans_before:]
+    refinements = policy.refinement_wall_times[refinements_before:]
     path = np.asarray(positions)
     record = EpisodeRecord(
         study=job.study,
