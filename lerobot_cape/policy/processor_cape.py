@@ -19,7 +19,7 @@ from lerobot.processor import (
 )
 from lerobot.processor.factory import make_policy_processor_pipelines
 
-from lerobot_cape.constants import ACTION, OBS_GOAL, OBS_STATE
+from lerobot_cape.constants import ACTION, OBS_GOAL, OBS_POINT_CLOUD, OBS_POINT_CLOUD_MASK, OBS_STATE
 from lerobot_cape.policy.configuration_cape import CapeConfig
 
 
@@ -64,6 +64,24 @@ class PoseWidthCheckStep(ObservationProcessorStep):
         return features
 
 
+@dataclass
+class AddCapeBatchDimensionStep(ObservationProcessorStep):
+    """Adds the batch dimension to the goal, point cloud and mask of a single observation, as LeRobot's
+    AddBatchDimensionProcessorStep does for `observation.state` (it does not know these keys)."""
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        unbatched_ndim = {OBS_GOAL: 1, OBS_POINT_CLOUD: 2, OBS_POINT_CLOUD_MASK: 1}
+        return {
+            key: value.unsqueeze(0) if key in unbatched_ndim and value.ndim == unbatched_ndim[key] else value
+            for key, value in observation.items()
+        }
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        return features
+
+
 def make_cape_pre_post_processors(
     config: CapeConfig,
     dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
@@ -71,7 +89,7 @@ def make_cape_pre_post_processors(
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
-    """Rename -> pose width check -> batch -> device -> normalise (poses only); unnormalise (action) -> cpu.
+    """Rename -> pose width check -> batch (state; goal, cloud, mask) -> device -> normalise (poses only); unnormalise (action) -> cpu.
 
     Only the three 9-D poses are normalised (min-max with the action statistics); the point cloud and its
     mask pass through in metres whatever feature type the environment gives them.
@@ -84,6 +102,7 @@ def make_cape_pre_post_processors(
             RenameObservationsProcessorStep(rename_map={}),
             PoseWidthCheckStep(pose_dim=config.pose_dim),
             AddBatchDimensionProcessorStep(),
+            AddCapeBatchDimensionStep(),
             DeviceProcessorStep(device=config.device),
             NormalizerProcessorStep(
                 features={OBS_STATE: pose, OBS_GOAL: pose, ACTION: action},
