@@ -107,6 +107,7 @@ def run_job(policy_path: str | Path, job: Job, out_dir: Path, env_kwargs: dict |
 def _run_episode(env, policy, preprocessor, postprocessor, env_preprocessor, env_postprocessor,
                  job: Job, seed: int, render: bool):
     policy.reset()
+    torch.manual_seed(seed)  # the sampler's noise, so a rerun of an episode gives the same outcome
     # The policy's timing lists span its lifetime; this episode's entries are the ones added below.
     first_plans_before, refinements_before = len(policy.first_plan_wall_times), len(policy.refinement_wall_times)
     observation, info = env.reset(seed=[seed], options={NEW_ROLLOUT_OPTION: True})

@@ -11,6 +11,7 @@ from huggingface_hub.constants import CONFIG_NAME
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, NormalizationMode
 from lerobot.optim.optimizers import AdamConfig
+from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 
 from lerobot_cape.constants import ACTION, OBS_GOAL, OBS_STATE, POSE_DIM
 
@@ -116,6 +117,9 @@ class CapeConfig(PreTrainedConfig):
         optimizer_eps: Adam epsilon.
         optimizer_weight_decay: Adam weight decay.
         optimizer_grad_clip_norm: gradient-norm clip used by lerobot-train.
+        scheduler_warmup_steps: None (default, the paper's constant learning rate) or the number of linear
+            warm-up steps of a cosine annealing to zero over the run (LeRobot's
+            `cosine_annealing_with_warmup`), which the short CPU runs of the main job use.
         normalization_mapping: LeRobot's per-feature-type normalisation; CAPE supports MIN_MAX only (the
             in-cost unnormalisation assumes it).
     """
@@ -154,6 +158,7 @@ class CapeConfig(PreTrainedConfig):
     optimizer_eps: float = 1e-8
     optimizer_weight_decay: float = 0.0
     optimizer_grad_clip_norm: float = 10.0
+    scheduler_warmup_steps: int | None = None
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -183,6 +188,8 @@ class CapeConfig(PreTrainedConfig):
             raise ValueError(f"guidance_scale: expected lambda >= 0, got {self.guidance_scale}")
         if self.starts_per_sample < 1:
             raise ValueError(f"starts_per_sample: expected >= 1, got {self.starts_per_sample}")
+        if self.scheduler_warmup_steps is not None and self.scheduler_warmup_steps < 0:
+            raise ValueError(f"scheduler_warmup_steps: expected None or >= 0, got {self.scheduler_warmup_steps}")
         if self.history_length < 1:
             raise ValueError(f"history_length: expected >= 1, got {self.history_length}")
         downsampling = 2 ** (len(self.unet_dim_mults) - 1)
@@ -237,8 +244,10 @@ class CapeConfig(PreTrainedConfig):
             grad_clip_norm=self.optimizer_grad_clip_norm,
         )
 
-    def get_scheduler_preset(self) -> None:
-        return None
+    def get_scheduler_preset(self) -> CosineAnnealingWithWarmupSchedulerConfig | None:
+        if self.scheduler_warmup_steps is None:
+            return None
+        return CosineAnnealingWithWarmupSchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps)
 
     def validate_features(self) -> None:
         expected = {OBS_STATE: self.input_features, OBS_GOAL: self.input_features, ACTION: self.output_features}
