@@ -2,10 +2,11 @@
 
 `get_layout(scene, index)` is deterministic: layout `index` of scene Env<n> is drawn from
 `np.random.default_rng(EVAL_SEED_BASE + 1000 * n + index)` (far above the training data's seeds,
-which start at 0), redrawn from the same generator until it passes every check:
+which start at 0; VALIDATION_SEED_BASE instead under CAPE_LAYOUT_SPLIT=validation), redrawn from the same generator until it passes every check:
 
 - the goal and all five initial poses are reachable by IK, inside the task region and at least
   MIN_START_GOAL_DISTANCE from each other (robot/tasks.py's task distribution);
+- no obstacle comes within GOAL_KEEP_OUT (0.15 m) of the goal TCP;
 - no obstacle overlaps another, the robot base, the target object, a start TCP or the robot in any
   of its five initial configurations or at the goal (at least MIN_ROBOT_CLEARANCE away);
 - OMPL (robot/planning.py, RRTConnect) finds a joint path, with the TCP within the height limits,
@@ -39,7 +40,7 @@ from lerobot_cape.envs.scenes import (
     BOX,
     CONCEPT_WALL_HALF_SIZE,
     CYLINDER,
-    EVAL_SEED_BASE,
+    LAYOUT_SPLITS,
     N_INITIAL_POSES,
     N_LAYOUTS,
     SCENES,
@@ -49,6 +50,7 @@ from lerobot_cape.envs.scenes import (
     SMALL,
     SceneSpec,
     SizeClass,
+    layout_split,
 )
 from lerobot_cape.robot import ik, kinematics, panda_model, planning, tasks, workspace
 from lerobot_cape.robot.ik import solve_ik
@@ -63,6 +65,11 @@ OBSTACLE_Y_RANGE = (TASK_Y_RANGE[0] - 0.05, TASK_Y_RANGE[1] + 0.05)
 BASE_KEEP_OUT = 0.25  # m, from the robot base axis to any obstacle's footprint
 TARGET_KEEP_OUT = 0.06  # m, from the target object's centre to any obstacle's footprint
 START_KEEP_OUT = 0.05  # m, from a start TCP to any obstacle
+# m, from the goal TCP to any obstacle: the target stands apart from the clutter by more than the
+# end-effector sphere the policy guards (r + epsilon = 0.14 m), so reaching it never means entering
+# the cost's region (measured before this rule: 95-100 % of Env2-4 goals within 0.14 m, where every
+# guided planner hovered short of the goal).
+GOAL_KEEP_OUT = 0.15
 OBSTACLE_GAP = 0.01  # m between footprints of neighbouring obstacles
 PATH_BAND = 0.1  # m, how far to the side of a straight start-goal path a medium or large obstacle stands
 MIN_ROBOT_CLEARANCE = 0.025  # m, robot to obstacles in the initial and goal configurations
@@ -115,11 +122,14 @@ def _random_obstacle(size_class: SizeClass, rng: np.random.Generator, target_xy,
     return Obstacle(kind, (float(x), float(y), float(half_height)), tuple(float(s) for s in size), yaw)
 
 
-def _clear_of(obstacle: Obstacle, placed: list[Obstacle], target_xy: np.ndarray, start_tcps: np.ndarray) -> bool:
+def _clear_of(obstacle: Obstacle, placed: list[Obstacle], target_xy: np.ndarray, start_tcps: np.ndarray,
+              goal_tcp: np.ndarray) -> bool:
     xy, radius = np.asarray(obstacle.position[:2]), obstacle.footprint_radius
     if np.linalg.norm(xy) - radius < BASE_KEEP_OUT:
         return False
     if np.linalg.norm(xy - target_xy) - radius < TARGET_KEEP_OUT:
+        return False
+    if np.any(obstacle.distance(goal_tcp[None]) < GOAL_KEEP_OUT):
         return False
     if np.any(obstacle.distance(start_tcps) < START_KEEP_OUT):
         return False
@@ -128,10 +138,11 @@ def _clear_of(obstacle: Obstacle, placed: list[Obstacle], target_xy: np.ndarray,
     )
 
 
-def _draw_clear(size_class: SizeClass, others: list[Obstacle], rng, target_xy, start_tcps) -> Obstacle | None:
+def _draw_clear(size_class: SizeClass, others: list[Obstacle], rng, goal_tcp, start_tcps) -> Obstacle | None:
+    target_xy = goal_tcp[:2]
     for _ in range(200):
         candidate = _random_obstacle(size_class, rng, target_xy, start_tcps)
-        if _clear_of(candidate, others, target_xy, start_tcps):
+        if _clear_of(candidate, others, target_xy, start_tcps, goal_tcp):
             return candidate
     return None
 
@@ -147,14 +158,14 @@ def _too_close_to_robot(obstacles: list[Obstacle], configurations: list) -> set[
     return close
 
 
-def _place_clutter(spec: SceneSpec, rng, target_xy, start_tcps, configurations) -> tuple[Obstacle, ...] | None:
+def _place_clutter(spec: SceneSpec, rng, goal_tcp, start_tcps, configurations) -> tuple[Obstacle, ...] | None:
     """Largest obstacles first, each redrawn until it is clear of the base, target, starts and the
     obstacles before it; then those too close to the robot in a start or goal configuration are
     redrawn (rather than the whole layout: with 27 obstacles one of them nearly always is)."""
     classes = [size_class for size_class, count in spec.counts for _ in range(count)]
     obstacles: list[Obstacle] = []
     for size_class in classes:
-        obstacle = _draw_clear(size_class, obstacles, rng, target_xy, start_tcps)
+        obstacle = _draw_clear(size_class, obstacles, rng, goal_tcp, start_tcps)
         if obstacle is None:
             return None
         obstacles.append(obstacle)
@@ -164,7 +175,7 @@ def _place_clutter(spec: SceneSpec, rng, target_xy, start_tcps, configurations) 
             return tuple(obstacles)
         for i in sorted(offending):
             others = obstacles[:i] + obstacles[i + 1 :]
-            obstacle = _draw_clear(classes[i], others, rng, target_xy, start_tcps)
+            obstacle = _draw_clear(classes[i], others, rng, goal_tcp, start_tcps)
             if obstacle is None:
                 return None
             obstacles[i] = obstacle
@@ -271,7 +282,7 @@ def _draw_layout(spec: SceneSpec, index: int, rng: np.random.Generator, seed: in
         obstacles = (wall,)
     else:
         configurations = [task.goal_q] + [s.qpos for s in starts]
-        obstacles = _place_clutter(spec, rng, np.asarray(goal[:2]), start_tcps, configurations)
+        obstacles = _place_clutter(spec, rng, np.asarray(goal[:3]), start_tcps, configurations)
         if obstacles is None:
             return None
     target = (float(goal[0]), float(goal[1]), float(goal[2]))
@@ -287,10 +298,10 @@ def _draw_layout(spec: SceneSpec, index: int, rng: np.random.Generator, seed: in
     )
 
 
-def generate_layout(scene: str, index: int) -> Layout:
+def generate_layout(scene: str, index: int, split: str = "eval") -> Layout:
     """Draws layout `index` of `scene` and redraws it until every episode of it is solvable."""
     spec = SCENES[scene]
-    seed = EVAL_SEED_BASE + 1000 * spec.index + index
+    seed = LAYOUT_SPLITS[split] + 1000 * spec.index + index
     rng = np.random.default_rng(seed)
     free = PandaKinematics()
     for attempt in range(MAX_ATTEMPTS):
@@ -300,17 +311,21 @@ def generate_layout(scene: str, index: int) -> Layout:
     raise RuntimeError(f"generate_layout: no solvable layout for scene {scene!r} index {index} in {MAX_ATTEMPTS} draws")
 
 
-@functools.cache
 def get_layout(scene: str, index: int) -> Layout:
-    """Layout `index` (0..19) of `scene`, from the cache when it was generated before."""
+    """Layout `index` (0..19) of `scene` in the current split (`layout_split()`), cached."""
+    return _get_layout(scene, index, layout_split())
+
+
+@functools.cache
+def _get_layout(scene: str, index: int, split: str) -> Layout:
     if scene not in SCENES:
         raise ValueError(f"scene: expected one of {list(SCENES)}, got {scene!r}")
     if not 0 <= index < N_LAYOUTS:
         raise ValueError(f"index: expected a layout index in [0, {N_LAYOUTS}), got {index}")
-    path = _cache_dir() / f"{scene}_{index:02d}-{_fingerprint()}.json"
+    path = _cache_dir() / f"{scene}_{index:02d}-{split}-{_fingerprint()}.json"
     if path.exists():
         return Layout.from_json(json.loads(path.read_text()))
-    layout = generate_layout(scene, index)
+    layout = generate_layout(scene, index, split)
     path.parent.mkdir(parents=True, exist_ok=True)
     # Write-then-rename: workers of an AsyncVectorEnv may generate the same layout at once.
     with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:

@@ -23,10 +23,24 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, field
 
+import os
+
 import numpy as np
 
 # Benchmark layouts are drawn from seeds at and above this base; training data uses seeds from 0 upward.
 EVAL_SEED_BASE = 1_000_000
+# Validation layouts (same scenes, other seeds) for choosing inference settings without touching the
+# evaluation layouts: set CAPE_LAYOUT_SPLIT=validation.
+VALIDATION_SEED_BASE = 3_000_000
+LAYOUT_SPLITS = {"eval": EVAL_SEED_BASE, "validation": VALIDATION_SEED_BASE}
+
+
+def layout_split() -> str:
+    """The layout split environments draw from: $CAPE_LAYOUT_SPLIT, "eval" (the benchmark) by default."""
+    split = os.environ.get("CAPE_LAYOUT_SPLIT", "eval")
+    if split not in LAYOUT_SPLITS:
+        raise ValueError(f"CAPE_LAYOUT_SPLIT: expected one of {sorted(LAYOUT_SPLITS)}, got {split!r}")
+    return split
 N_LAYOUTS = 20
 N_INITIAL_POSES = 5
 N_EPISODES = N_LAYOUTS * N_INITIAL_POSES

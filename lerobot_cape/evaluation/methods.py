@@ -54,8 +54,14 @@ class Job:
     study: str = "table"  # "table", "lambda", "m_delta", "chi"
     videos: int = 0  # how many of these episodes to render to mp4
     record_plans: bool = False  # keep every planned trajectory (for the 3-D figure)
+    inference: dict = field(default_factory=dict)  # settings shared by every job of the run
+
+    @property
+    def settings(self) -> dict:
+        """What the policy runs with: the run's shared settings, then this job's own."""
+        return {**self.inference, **self.overrides}
 
     @property
     def name(self) -> str:
-        settings = "_".join(f"{k}{v}" for k, v in sorted(self.overrides.items()) if k != "planner")
+        settings = "_".join(f"{k}{v}" for k, v in sorted(self.settings.items()) if k != "planner")
         return "-".join(p for p in (self.study, self.method.replace("+", "_"), self.task, settings) if p)

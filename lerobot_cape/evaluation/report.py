@@ -83,6 +83,28 @@ def table_one_markdown(table: dict) -> str:
     return "\n".join(lines)
 
 
+def collisions_markdown(table: dict) -> str:
+    """Where collisions come from: the paper's guidance covers only the end-effector sphere, so a collision
+    with the hand uninvolved is the arm's links (forearm, elbow) sweeping through an obstacle."""
+    header = "| Policy | " + " | ".join(f"{c.title} ({c.regime})" for c in TABLE_CELLS) + " |"
+    lines = [header, "|" + "---|" * (len(TABLE_CELLS) + 1)]
+    for method, row in table.items():
+        cells = []
+        for c in TABLE_CELLS:
+            s = row["cells"].get(c.task)
+            if s is None:
+                cells.append("-")
+                continue
+            collisions = round(s["CR"] * s["episodes"])
+            hand = round((s["hand_collision_share"] or 0.0) * collisions)
+            cells.append(f"{collisions} ({hand} hand, {collisions - hand} arm only)")
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("Collisions per cell; \"hand\": the hand or fingers touched an obstacle (the part the "
+                 "guidance's sphere covers), \"arm only\": only the links did.")
+    return "\n".join(lines)
+
+
 def sweep_markdown(records: list[dict], study: str, key: str) -> str:
     groups = group(records, study)
     if not groups:
@@ -181,9 +203,12 @@ def plot_trajectories_3d(records: list[dict], path: Path) -> bool:
 
 def write_report(results_dir: Path, run_info: dict) -> str:
     """Writes results.json, results.md and the plots; returns the Markdown."""
-    records = load_records(results_dir)
+    # Only this run's shared settings: an earlier run into the same folder with others is left out.
+    inference = run_info.get("settings", {}).get("inference", {})
+    records = [r for r in load_records(results_dir) if r.get("inference", {}) == inference]
     table = table_one(records)
-    markdown = ["# CAPE reproduction: results", "", "## Table I", "", table_one_markdown(table)]
+    markdown = ["# CAPE reproduction: results", "", "## Table I", "", table_one_markdown(table),
+                "", "## Collisions: hand or arm", "", collisions_markdown(table)]
     sections = {
         "lambda": ("## SR vs guidance strength", sweep_markdown(records, "lambda", "lambda")),
         "m_delta": ("## m x delta (Env3 medium, wrist camera; SR/CR)", m_delta_markdown(records)),

@@ -12,6 +12,7 @@ seed base, disjoint from the data seed.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import multiprocessing as mp
 import os
@@ -37,7 +38,16 @@ def spread_episodes(count: int) -> tuple[int, ...]:
 
 
 def plan_jobs(config: dict) -> list[Job]:
-    """Every evaluation job the config asks for; identical episodes for every method of a study."""
+    """Every evaluation job the config asks for; identical episodes for every method of a study.
+
+    `config["inference"]` (optional) holds policy settings every job shares, e.g. the guidance space and
+    strength chosen on validation layouts; a study's own settings (the swept lambda, m, delta, chi) win.
+    """
+    inference = config.get("inference", {})
+    return [dataclasses.replace(job, inference=dict(inference)) for job in _study_jobs(config)]
+
+
+def _study_jobs(config: dict) -> list[Job]:
     jobs = []
     table_episodes = spread_episodes(config["table"]["episodes"])
     tasks = config["table"].get("tasks", [c.task for c in TABLE_CELLS])
@@ -164,7 +174,10 @@ def main(argv: list[str] | None = None) -> None:
     config = json.loads(config_path.read_text())
     os.environ.setdefault("MUJOCO_GL", "egl")
     args.out.mkdir(parents=True, exist_ok=True)
-    print(f"[cape-reproduce] config {config_path.name}: {config.get('description', '')}", flush=True)
+    from lerobot_cape.envs.scenes import layout_split
+
+    split = layout_split()
+    print(f"[cape-reproduce] config {config_path.name}, {split} layouts: {config.get('description', '')}", flush=True)
 
     stage_times = {}
     started = time.perf_counter()
@@ -184,6 +197,7 @@ def main(argv: list[str] | None = None) -> None:
     run_info = {
         "command": " ".join(["cape-reproduce", *(argv if argv is not None else sys.argv[1:])]),
         "config": config_path.name,
+        "layout_split": split,
         "settings": config,
         "policy_path": str(policy_path),
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.platform()}",

@@ -35,7 +35,8 @@ class EpisodeRecord:
     method: str
     task: str
     seed: int
-    overrides: dict
+    overrides: dict  # the study's own settings (planner, swept values)
+    inference: dict  # the run's shared settings
     outcome: str  # "success" | "collision" | "not_completed"
     steps: int
     hand_collision: bool
@@ -81,7 +82,7 @@ def run_job(policy_path: str | Path, job: Job, out_dir: Path, env_kwargs: dict |
     env_cfg = make_env_config(ENV_TYPE, task=job.task, **(env_kwargs or {}))
     envs = make_env(env_cfg, n_envs=1)
     env = envs[ENV_TYPE][0]
-    policy, preprocessor, postprocessor = load_policy(policy_path, env_cfg, job.overrides)
+    policy, preprocessor, postprocessor = load_policy(policy_path, env_cfg, job.settings)
     env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
     fps = env.unwrapped.metadata.get("render_fps", 10) if hasattr(env, "unwrapped") else 10
 
@@ -151,6 +152,7 @@ def _run_episode(env, policy, preprocessor, postprocessor, env_preprocessor, env
         task=job.task,
         seed=seed,
         overrides=dict(job.overrides),
+        inference=dict(job.inference),
         outcome=outcome,
         steps=steps,
         hand_collision=hand_collision,

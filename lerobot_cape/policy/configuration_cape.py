@@ -17,6 +17,7 @@ from lerobot_cape.constants import ACTION, OBS_GOAL, OBS_STATE, POSE_DIM
 
 PLANNERS = ("cape", "mpd", "mpd_refine", "dp_guidance")
 PRIOR_RESAMPLINGS = ("interpolate", "pad")
+GUIDANCE_SPACES = ("normalized", "metric")
 
 
 def require_cape_checkpoint(pretrained_name_or_path: str | Path) -> None:
@@ -107,6 +108,12 @@ class CapeConfig(PreTrainedConfig):
             slows down geometrically (measured: it stalls short of the goal).
         m: trajectory prefix length, waypoints executed between two (re)plans.
         guidance_scale: lambda, strength of the collision-cost gradient step.
+        guidance_space: where the step -lambda * grad L is taken. "normalized": the gradient w.r.t. the
+            min-max-normalised trajectory, added to it (MPD's convention); a waypoint then moves by
+            lambda * (span/2)^2 * grad_p L metres, so the step depends on the dataset's box and is
+            anisotropic (here the z span is a third of the y span: ten times smaller steps upwards).
+            "metric": the step is taken on the positions in metres, -lambda * grad_p L, the same in every
+            direction and for every dataset (lambda in metres per unit of the metric cost's gradient).
         chi: guidance start step; guidance is applied at denoising steps t <= chi.
         sphere_radius: r_eef, radius (m) of the sphere approximating the end-effector in the cost.
         safety_margin: epsilon, safety distance (m) added to the radius in the cost.
@@ -148,6 +155,7 @@ class CapeConfig(PreTrainedConfig):
     prior_resampling: str = "pad"
     m: int = 2
     guidance_scale: float = 0.2
+    guidance_space: str = "normalized"
     chi: int = 5
     sphere_radius: float = 0.08
     safety_margin: float = 0.06
@@ -184,6 +192,8 @@ class CapeConfig(PreTrainedConfig):
             raise ValueError(f"m: expected 1 <= m <= horizon - 2 = {self.horizon - 2}, got {self.m}")
         if not 0 <= self.chi <= self.num_diffusion_steps:
             raise ValueError(f"chi: expected 0 <= chi <= {self.num_diffusion_steps}, got {self.chi}")
+        if self.guidance_space not in GUIDANCE_SPACES:
+            raise ValueError(f"guidance_space: expected one of {GUIDANCE_SPACES}, got {self.guidance_space!r}")
         if self.guidance_scale < 0:
             raise ValueError(f"guidance_scale: expected lambda >= 0, got {self.guidance_scale}")
         if self.starts_per_sample < 1:

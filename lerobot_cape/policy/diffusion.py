@@ -130,10 +130,13 @@ def guided_denoising(
     schedule: DiffusionSchedule,
     clamp_goal: bool = True,
     clip_denoised: bool = True,
+    gradient_preconditioner: Tensor | None = None,
 ) -> Tensor:
     """Algorithm 1 (Guided Denoising for Motion Planning): tau_t at noise level t -> tau_0.
 
     `clamp_goal=False` clamps the start only (the DP+Guidance baseline, where the goal is conditioning).
+    `gradient_preconditioner` (d,) multiplies the gradient per pose dimension before the step (see
+    `CapeConfig.guidance_space`); None takes the gradient w.r.t. the normalised trajectory as it is.
     """
     goal = context.goal if clamp_goal else None
     tau = clamp_boundary(tau_t, context.start, goal)  # Algorithm 2, line 4, for any starting level
@@ -143,7 +146,10 @@ def guided_denoising(
         mu = schedule.posterior_mean(tau, step, epsilon, clip_denoised)  # line 2, the Background equation
         noise = schedule.sigmas[step] * torch.randn_like(mu) if step > 1 else torch.zeros_like(mu)
         if step <= chi and guidance_scale > 0:  # line 3
-            g = -guidance_scale * guidance_gradient(mu, cost, point_cloud)  # line 4
+            gradient = guidance_gradient(mu, cost, point_cloud)
+            if gradient_preconditioner is not None:
+                gradient = gradient * gradient_preconditioner
+            g = -guidance_scale * gradient  # line 4
             tau = mu + g + noise  # line 5, the guidance equation
         else:
             tau = mu + noise

@@ -275,7 +275,18 @@ class CapeModel(nn.Module):
         return GuidedDenoiser(
             eps_model=self.eps, cost=self.collision_cost, schedule=self.schedule, chi=c.chi,
             guidance_scale=c.guidance_scale, clip_denoised=c.clip_denoised,
+            gradient_preconditioner=self.metric_preconditioner() if c.guidance_space == "metric" else None,
         )
+
+    def metric_preconditioner(self) -> Tensor:
+        """(2 / span)^2 per dimension: turns the gradient w.r.t. the normalised trajectory into the step
+        that moves each waypoint by -lambda * grad_p L in metres (grad_norm = grad_p * span / 2, and a
+        metric step dp maps to dp * 2 / span in the normalised space)."""
+        span = self.action_max[:3] - self.action_min[:3]
+        span = torch.where(span == 0, torch.full_like(span, _MIN_MAX_EPS), span)
+        preconditioner = torch.ones_like(self.action_max)  # the cost does not depend on the rotation
+        preconditioner[:3] = (2.0 / span) ** 2
+        return preconditioner
 
     def compute_loss(self, batch: dict[str, Tensor]) -> Tensor:
         """Per-sample DDPM epsilon loss ||eps - eps_theta(tau_t, t, O)||^2 on the normalised trajectory."""

@@ -35,6 +35,7 @@ class GuidedDenoiser:
     chi: int
     guidance_scale: float
     clip_denoised: bool
+    gradient_preconditioner: Tensor | None = None
 
     def __call__(
         self, tau_t: Tensor, t: int, context: TaskContext, point_cloud: PointCloud, clamp_goal: bool = True
@@ -42,6 +43,7 @@ class GuidedDenoiser:
         return guided_denoising(
             tau_t, t, self.chi, context, self.eps_model, point_cloud, self.cost, self.guidance_scale,
             self.schedule, clamp_goal=clamp_goal, clip_denoised=self.clip_denoised,
+            gradient_preconditioner=self.gradient_preconditioner,
         )
 
 

@@ -6,6 +6,7 @@ import pytest
 from lerobot_cape.envs.contacts import ContactMonitor
 from lerobot_cape.envs.layouts import (
     BASE_KEEP_OUT,
+    GOAL_KEEP_OUT,
     MIN_ROBOT_CLEARANCE,
     START_KEEP_OUT,
     TARGET_KEEP_OUT,
@@ -83,6 +84,7 @@ def test_layout_is_valid_obstacles_clear_of_start_goal_robot_and_each_other(scen
         assert np.linalg.norm(xy) - o.footprint_radius >= BASE_KEEP_OUT
         assert np.linalg.norm(xy - goal[:2]) - o.footprint_radius >= TARGET_KEEP_OUT
         assert np.all(o.distance(starts[:, :3]) >= START_KEEP_OUT)
+        assert o.distance(goal[None, :3])[0] >= GOAL_KEEP_OUT  # the guarded sphere at the goal is free
         for other in layout.obstacles[i + 1 :]:
             gap = np.linalg.norm(xy - np.asarray(other.position[:2])) - o.footprint_radius - other.footprint_radius
             assert gap > 0
@@ -117,3 +119,15 @@ def test_concept_wall_stands_on_every_straight_start_goal_path():
 def test_layout_prints_as_a_readable_summary():
     text = get_layout("easy", 0).describe()
     assert "scene easy layout 0" in text and text.count("\n") == 2 + 5 + 25 - 1
+
+
+def test_the_validation_split_draws_other_layouts_of_the_same_scenes(monkeypatch):
+    evaluation = get_layout("easy", 0)
+    monkeypatch.setenv("CAPE_LAYOUT_SPLIT", "validation")
+    validation = get_layout("easy", 0)
+    assert validation == generate_layout("easy", 0, "validation")
+    assert validation.seed != evaluation.seed and validation.obstacles != evaluation.obstacles
+    assert len(validation.obstacles) == len(evaluation.obstacles)
+    monkeypatch.setenv("CAPE_LAYOUT_SPLIT", "test")
+    with pytest.raises(ValueError, match="CAPE_LAYOUT_SPLIT"):
+        get_layout("easy", 0)

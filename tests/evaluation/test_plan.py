@@ -61,3 +61,17 @@ def test_rates_sum_to_one_and_frequency_is_inverse_mean_refinement_time():
     assert s["refinement_hz"] == pytest.approx(1 / 0.016666666)
     assert s["hand_collision_share"] == 1.0
     assert table_one(records)["CAPE"]["cells"]["easy_full"]["episodes"] == 3
+
+
+def test_shared_inference_settings_reach_every_job_and_a_sweep_keeps_its_own_value():
+    config = {
+        "table": {"episodes": 1, "tasks": ["medium_full"]},
+        "ablations": {"lambda": {"tasks": ["medium_full"], "values": [0.5], "episodes": 1}},
+        "inference": {"guidance_space": "metric", "guidance_scale": 0.05},
+    }
+    jobs = plan_jobs(config)
+    assert all(j.settings["guidance_space"] == "metric" for j in jobs)
+    assert {j.settings["guidance_scale"] for j in jobs if j.study == "table"} == {0.05}
+    assert {j.settings["guidance_scale"] for j in jobs if j.study == "lambda"} == {0.5}
+    plain = {j.name for j in plan_jobs({k: v for k, v in config.items() if k != "inference"})}
+    assert not plain & {j.name for j in jobs}  # other shared settings never reuse these results

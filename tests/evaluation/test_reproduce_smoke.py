@@ -47,6 +47,7 @@ def test_every_method_ran_the_same_episodes_and_each_is_accounted_for(smoke_resu
              for line in path.read_text().splitlines()]
     assert len(lines) == episodes * len(METHODS)
     assert all(r["outcome"] in {"success", "collision", "not_completed"} for r in lines)
+    assert all(r["inference"] == config["inference"] for r in lines)  # the shared settings were run
 
 
 def test_refining_methods_report_a_refinement_frequency_and_mpd_does_not(smoke_results):
@@ -55,6 +56,7 @@ def test_refining_methods_report_a_refinement_frequency_and_mpd_does_not(smoke_r
     assert table["CAPE"]["hz"] is None or table["CAPE"]["hz"] > 0  # None only if every episode ended at once
     markdown = (smoke_results / "results.md").read_text()
     assert "| CAPE |" in markdown and "| CAPE (paper) |" in markdown
+    assert "## Collisions: hand or arm" in markdown
 
 
 def test_a_video_is_written_per_requested_episode(smoke_results):
