@@ -146,6 +146,7 @@ def plot_sr_vs_lambda(records: list[dict], path: Path) -> bool:
     if not groups:
         return False
     tasks = sorted({task for _, task, _ in groups})
+    space = next(iter(groups.values()))[0].get("inference", {}).get("guidance_space", "normalized")
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
     for ax, task in zip(axes[0], tasks):
         for method in ("CAPE", "MPD+Refine", "MPD"):
@@ -154,7 +155,7 @@ def plot_sr_vs_lambda(records: list[dict], path: Path) -> bool:
             if points:
                 ax.plot(*zip(*points), marker="o", label=method)
         ax.set_xscale("log")
-        ax.set_xlabel("guidance strength $\\lambda$")
+        ax.set_xlabel(f"guidance strength $\\lambda$ (guidance_space={space})")
         ax.set_ylabel("success rate")
         ax.set_ylim(0, 1.02)
         ax.set_title(task)
@@ -181,7 +182,7 @@ def plot_trajectories_3d(records: list[dict], path: Path) -> bool:
         ax = fig.add_subplot(1, len(recorded), i + 1, projection="3d")
         if r.get("obstacle_points"):
             cloud = np.asarray(r["obstacle_points"])
-            ax.scatter(*cloud.T, s=1, c="grey", alpha=0.3)
+            ax.scatter(*cloud.T, s=2, c="grey", alpha=0.5)
         plans = r["plans"]
         colours = plt.cm.viridis(np.linspace(0, 1, len(plans)))
         for plan, colour in list(zip(plans, colours))[:: max(1, len(plans) // 12)]:

@@ -188,6 +188,7 @@ class CapePolicy(PreTrainedPolicy):
             f"| prior resampling | `{c.prior_resampling}` |\n"
             f"| prefix length m | {c.m} |\n"
             f"| guidance scale lambda | {c.guidance_scale} |\n"
+            f"| guidance space | `{c.guidance_space}` |\n"
             f"| guidance start step chi | {c.chi} |\n"
             f"| collision sphere radius | {c.sphere_radius} m |\n"
             f"| safety margin | {c.safety_margin} m |\n"

@@ -61,7 +61,8 @@ def test_the_model_card_names_the_planner_settings(make_policy):
     card = str(policy.generate_model_card("local/cape_tiny", "cape", None, ["cape"]))
     assert "## CAPE planner settings" in card
     for line in ("| planner | `cape` |", "| intermediate noise level delta | 2 |", "| prefix length m | 2 |",
-                 "| guidance scale lambda | 0.2 |", "| guidance start step chi | 5 |",
+                 "| guidance scale lambda | 0.2 |", "| guidance space | `normalized` |",
+                 "| guidance start step chi | 5 |",
                  "| collision sphere radius | 0.08 m |", "| safety margin | 0.06 m |"):
         assert line in card
     assert "local/cape_tiny" in card and "lerobot" in card
