@@ -2,7 +2,8 @@
 
 `get_layout(scene, index)` is deterministic: layout `index` of scene Env<n> is drawn from
 `np.random.default_rng(EVAL_SEED_BASE + 1000 * n + index)` (far above the training data's seeds,
-which start at 0; VALIDATION_SEED_BASE instead under CAPE_LAYOUT_SPLIT=validation), redrawn from the same generator until it passes every check:
+which start at 0; VALIDATION_SEED_BASE instead under CAPE_LAYOUT_SPLIT=validation), redrawn from the
+same generator until it passes every check:
 
 - the goal and all five initial poses are reachable by IK, inside the task region and at least
   MIN_START_GOAL_DISTANCE from each other (robot/tasks.py's task distribution);
@@ -122,14 +123,13 @@ def _random_obstacle(size_class: SizeClass, rng: np.random.Generator, target_xy,
     return Obstacle(kind, (float(x), float(y), float(half_height)), tuple(float(s) for s in size), yaw)
 
 
-def _clear_of(obstacle: Obstacle, placed: list[Obstacle], target_xy: np.ndarray, start_tcps: np.ndarray,
-              goal_tcp: np.ndarray) -> bool:
+def _clear_of(obstacle: Obstacle, placed: list[Obstacle], goal_tcp: np.ndarray, start_tcps: np.ndarray) -> bool:
     xy, radius = np.asarray(obstacle.position[:2]), obstacle.footprint_radius
     if np.linalg.norm(xy) - radius < BASE_KEEP_OUT:
         return False
-    if np.linalg.norm(xy - target_xy) - radius < TARGET_KEEP_OUT:
+    if np.linalg.norm(xy - goal_tcp[:2]) - radius < TARGET_KEEP_OUT:
         return False
-    if np.any(obstacle.distance(goal_tcp[None]) < GOAL_KEEP_OUT):
+    if obstacle.distance(goal_tcp[None])[0] < GOAL_KEEP_OUT:
         return False
     if np.any(obstacle.distance(start_tcps) < START_KEEP_OUT):
         return False
@@ -139,10 +139,9 @@ def _clear_of(obstacle: Obstacle, placed: list[Obstacle], target_xy: np.ndarray,
 
 
 def _draw_clear(size_class: SizeClass, others: list[Obstacle], rng, goal_tcp, start_tcps) -> Obstacle | None:
-    target_xy = goal_tcp[:2]
     for _ in range(200):
-        candidate = _random_obstacle(size_class, rng, target_xy, start_tcps)
-        if _clear_of(candidate, others, target_xy, start_tcps, goal_tcp):
+        candidate = _random_obstacle(size_class, rng, goal_tcp[:2], start_tcps)
+        if _clear_of(candidate, others, goal_tcp, start_tcps):
             return candidate
     return None
 

@@ -21,9 +21,8 @@ Env2 "easy": 25 small; Env3 "medium": 15 small + 2 medium; Env4 "hard": 25 small
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
-
 import os
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -33,6 +32,9 @@ EVAL_SEED_BASE = 1_000_000
 # evaluation layouts: set CAPE_LAYOUT_SPLIT=validation.
 VALIDATION_SEED_BASE = 3_000_000
 LAYOUT_SPLITS = {"eval": EVAL_SEED_BASE, "validation": VALIDATION_SEED_BASE}
+N_LAYOUTS = 20
+N_INITIAL_POSES = 5
+N_EPISODES = N_LAYOUTS * N_INITIAL_POSES
 
 
 def layout_split() -> str:
@@ -41,9 +43,6 @@ def layout_split() -> str:
     if split not in LAYOUT_SPLITS:
         raise ValueError(f"CAPE_LAYOUT_SPLIT: expected one of {sorted(LAYOUT_SPLITS)}, got {split!r}")
     return split
-N_LAYOUTS = 20
-N_INITIAL_POSES = 5
-N_EPISODES = N_LAYOUTS * N_INITIAL_POSES
 
 SCENE_NAMES = ("concept", "easy", "medium", "hard")
 REGIMES = ("full", "wrist")

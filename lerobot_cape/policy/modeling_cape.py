@@ -255,11 +255,14 @@ class CapeModel(nn.Module):
                 "checkpoint), got none: build the policy with dataset_stats or load it with from_pretrained"
             )
 
+    def _span(self) -> Tensor:
+        """max - min of the action statistics, as LeRobot's MIN_MAX normalisation guards a zero span."""
+        span = self.action_max - self.action_min
+        return torch.where(span == 0, torch.full_like(span, _MIN_MAX_EPS), span)
+
     def unnormalize(self, tau: Tensor) -> Tensor:
         """Inverse of LeRobot's MIN_MAX normalisation with the action statistics, differentiable."""
-        span = self.action_max - self.action_min
-        span = torch.where(span == 0, torch.full_like(span, _MIN_MAX_EPS), span)
-        return (tau + 1.0) / 2.0 * span + self.action_min
+        return (tau + 1.0) / 2.0 * self._span() + self.action_min
 
     def positions_in_metres(self, tau: Tensor) -> Tensor:
         return self.unnormalize(tau)[..., :3]
@@ -283,10 +286,8 @@ class CapeModel(nn.Module):
         """(2 / span)^2 per dimension: turns the gradient w.r.t. the normalised trajectory into the step
         that moves each waypoint by -lambda * grad_p L in metres (grad_norm = grad_p * span / 2, and a
         metric step dp maps to dp * 2 / span in the normalised space)."""
-        span = self.action_max[:3] - self.action_min[:3]
-        span = torch.where(span == 0, torch.full_like(span, _MIN_MAX_EPS), span)
         preconditioner = torch.ones_like(self.action_max)  # the cost does not depend on the rotation
-        preconditioner[:3] = (2.0 / span) ** 2
+        preconditioner[:3] = (2.0 / self._span()[:3]) ** 2
         return preconditioner
 
     def compute_loss(self, batch: dict[str, Tensor]) -> Tensor:
