@@ -55,6 +55,7 @@ class Job:
     videos: int = 0  # how many of these episodes to render to mp4
     record_plans: bool = False  # keep every planned trajectory (for the 3-D figure)
     inference: dict = field(default_factory=dict)  # settings shared by every job of the run
+    tag: str = ""  # tells apart jobs that differ in nothing above but their episodes (the figure's)
 
     @property
     def settings(self) -> dict:
@@ -64,4 +65,4 @@ class Job:
     @property
     def name(self) -> str:
         settings = "_".join(f"{k}{v}" for k, v in sorted(self.settings.items()) if k != "planner")
-        return "-".join(p for p in (self.study, self.method.replace("+", "_"), self.task, settings) if p)
+        return "-".join(p for p in (self.study, self.method.replace("+", "_"), self.task, settings, self.tag) if p)

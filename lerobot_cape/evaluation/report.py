@@ -167,37 +167,77 @@ def plot_sr_vs_lambda(records: list[dict], path: Path) -> bool:
     return True
 
 
-def plot_trajectories_3d(records: list[dict], path: Path) -> bool:
-    """Executed path and successive plans of CAPE vs MPD on the same episode (the paper's Fig. 4)."""
+def _footprint(obstacle: dict, sides: int = 24) -> np.ndarray:
+    """The obstacle's outline on the table, (k, 2): a yawed rectangle or a circle."""
+    x, y, _ = obstacle["position"]
+    if obstacle["kind"] == "box":
+        hx, hy = obstacle["size"][:2]
+        corners = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
+    else:
+        angles = np.linspace(0, 2 * np.pi, sides, endpoint=False)
+        corners = obstacle["size"][0] * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    c, s = np.cos(obstacle.get("yaw", 0.0)), np.sin(obstacle.get("yaw", 0.0))
+    return corners @ np.array([[c, s], [-s, c]]) + [x, y]
+
+
+def _prism_faces(outline: np.ndarray, height: float) -> list[np.ndarray]:
+    bottom, top = np.c_[outline, np.zeros(len(outline))], np.c_[outline, np.full(len(outline), height)]
+    sides = [np.array([bottom[i], bottom[i - 1], top[i - 1], top[i]]) for i in range(len(outline))]
+    return [bottom, top, *sides]
+
+
+def plot_trajectories_3d(records: list[dict], path: Path, task: str, seed: int) -> bool:
+    """CAPE vs MPD on one episode (the paper's Fig. 4): the layout's obstacles, the successive plans
+    coloured from the first (dark) to the last (yellow), and the executed path; a 3-D view above,
+    the top view below, both to scale."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Polygon
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    recorded = {r["method"]: r for r in records if r["study"] == "trajectories" and r.get("plans")}
+    recorded = {r["method"]: r for r in records
+                if r["study"] == "trajectories" and r["task"] == task and r["seed"] == seed and r.get("plans")}
     if not recorded:
         return False
-    fig = plt.figure(figsize=(6 * len(recorded), 5.5))
+    paths = [np.asarray(p) for r in recorded.values() for p in (*r["plans"], r["executed"])]
+    low = np.min([p.min(axis=0) for p in paths], axis=0) - 0.12
+    high = np.max([p.max(axis=0) for p in paths], axis=0) + 0.12
+    low[2], high[2] = 0.0, max(high[2], 0.25)
+    fig = plt.figure(figsize=(6.5 * len(recorded), 11))
     for i, (method, r) in enumerate(sorted(recorded.items())):
-        ax = fig.add_subplot(1, len(recorded), i + 1, projection="3d")
-        if r.get("obstacle_points"):
-            cloud = np.asarray(r["obstacle_points"])
-            ax.scatter(*cloud.T, s=2, c="grey", alpha=0.5)
+        ax3d = fig.add_subplot(2, len(recorded), i + 1, projection="3d")
+        top = fig.add_subplot(2, len(recorded), len(recorded) + i + 1)
+        for obstacle in r.get("obstacles") or []:
+            outline = _footprint(obstacle)
+            if np.all(outline.max(axis=0) < low[:2]) or np.all(outline.min(axis=0) > high[:2]):
+                continue  # away from the paths: would only stretch the axes
+            height = 2.0 * obstacle["size"][-1]
+            ax3d.add_collection3d(Poly3DCollection(_prism_faces(outline, height), facecolor="grey",
+                                                   edgecolor="dimgrey", linewidth=0.3, alpha=0.25))
+            top.add_patch(Polygon(outline, closed=True, facecolor=plt.cm.Greys(0.3 + 2 * height), alpha=0.8))
         plans = r["plans"]
         colours = plt.cm.viridis(np.linspace(0, 1, len(plans)))
         for plan, colour in list(zip(plans, colours))[:: max(1, len(plans) // 12)]:
-            ax.plot(*np.asarray(plan).T, color=colour, lw=0.8, alpha=0.8)
+            plan = np.asarray(plan)
+            ax3d.plot(*plan.T, color=colour, lw=0.9, alpha=0.9)
+            top.plot(*plan[:, :2].T, color=colour, lw=0.9, alpha=0.9)
         executed = np.asarray(r["executed"])
-        ax.plot(*executed.T, color="red", lw=2.5, label="executed")
-        ax.scatter(*executed[0], color="green", s=40, label="start")
-        ax.scatter(*np.asarray(plans[0])[-1], color="black", marker="*", s=80, label="goal")
-        ax.set_title(f"{method} on {r['task']} seed {r['seed']}: {r['outcome']}")
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
-        ax.set_zlabel("z [m]")
-        ax.legend(loc="upper left", fontsize=8)
+        goal = np.asarray(plans[0])[-1]
+        for ax, dims in ((ax3d, slice(0, 3)), (top, slice(0, 2))):
+            ax.plot(*executed[:, dims].T, color="red", lw=2.5, label="executed")
+            ax.scatter(*executed[0, dims], color="green", s=40, zorder=5, label="start")
+            ax.scatter(*goal[dims], color="black", marker="*", s=90, zorder=5, label="goal")
+        ax3d.set(xlim=(low[0], high[0]), ylim=(low[1], high[1]), zlim=(low[2], high[2]),
+                 xlabel="x [m]", ylabel="y [m]", zlabel="z [m]")
+        ax3d.set_box_aspect(high - low)
+        ax3d.set_title(f"{method} on {task} episode {seed}: {r['outcome']} ({len(plans)} plans)")
+        ax3d.legend(loc="upper left", fontsize=8)
+        top.set(xlim=(low[0], high[0]), ylim=(low[1], high[1]), xlabel="x [m]", ylabel="y [m]", aspect="equal")
+        top.set_title("top view (obstacles darker = taller; plans dark -> yellow over time)", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=110)
     plt.close(fig)
     return True
 
@@ -206,7 +246,9 @@ def write_report(results_dir: Path, run_info: dict) -> str:
     """Writes results.json, results.md and the plots; returns the Markdown."""
     # Only this run's shared settings: an earlier run into the same folder with others is left out.
     inference = run_info.get("settings", {}).get("inference", {})
-    records = [r for r in load_records(results_dir) if r.get("inference", {}) == inference]
+    figure = run_info.get("trajectory_figure")
+    records = [r for r in load_records(results_dir) if r.get("inference", {}) == inference
+               and (r["study"] != "trajectories" or (figure and (r["task"], r["seed"]) == (figure["task"], figure["seed"])))]
     table = table_one(records)
     markdown = ["# CAPE reproduction: results", "", "## Table I", "", table_one_markdown(table),
                 "", "## Collisions: hand or arm", "", collisions_markdown(table)]
@@ -221,8 +263,10 @@ def write_report(results_dir: Path, run_info: dict) -> str:
     plots = []
     if plot_sr_vs_lambda(records, results_dir / "sr_vs_lambda.png"):
         plots.append("sr_vs_lambda.png")
-    if plot_trajectories_3d(records, results_dir / "trajectories_env4.png"):
-        plots.append("trajectories_env4.png")
+    if figure:
+        name = f"trajectories_{figure['task']}.png"
+        if plot_trajectories_3d(records, results_dir / name, figure["task"], figure["seed"]):
+            plots.append(name)
     markdown += ["", "## Run", "", "```", json.dumps(run_info, indent=2), "```"]
     if plots:
         markdown += ["", "## Figures", ""] + [f"![{p}]({p})" for p in plots]

@@ -28,6 +28,8 @@ from lerobot_cape.evaluation.methods import METHODS, TABLE_CELLS, Job
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 DATASET_REPO_ID = "local/cape_rrt"
+FIGURE_AUTO = "auto"  # trajectory_figure.seed: chosen from Table I's outcomes by `choose_figure_episode`
+STAGE_TIMES = "stage_times.json"  # wall time of each stage, kept across resumed invocations
 
 
 def spread_episodes(count: int) -> tuple[int, ...]:
@@ -42,6 +44,7 @@ def plan_jobs(config: dict) -> list[Job]:
 
     `config["inference"]` (optional) holds policy settings every job shares, e.g. the guidance space and
     strength chosen on validation layouts; a study's own settings (the swept lambda, m, delta, chi) win.
+    A trajectory figure with `"seed": "auto"` is left out: `figure_jobs` plans it from Table I's outcomes.
     """
     inference = config.get("inference", {})
     return [dataclasses.replace(job, inference=dict(inference)) for job in _study_jobs(config)]
@@ -77,11 +80,44 @@ def _study_jobs(config: dict) -> list[Job]:
             jobs.append(Job("CAPE", sweep["task"], spread_episodes(sweep["episodes"]),
                             {**METHODS["CAPE"], "chi": chi}, "chi"))
     figure = config.get("trajectory_figure")
-    if figure:
-        for method in ("CAPE", "MPD"):
-            jobs.append(Job(method, figure["task"], (figure["seed"],), dict(METHODS[method]), "trajectories",
-                            videos=1, record_plans=True))
+    if figure and figure["seed"] != FIGURE_AUTO:  # "auto" is planned once Table I has run
+        jobs += _figure_jobs(figure["task"], figure["seed"])
     return jobs
+
+
+def _figure_jobs(task: str, seed: int) -> list[Job]:
+    return [Job(method, task, (seed,), dict(METHODS[method]), "trajectories", videos=1, record_plans=True,
+                tag=f"episode{seed}") for method in ("CAPE", "MPD")]
+
+
+def figure_jobs(config: dict, seed: int) -> list[Job]:
+    """The 3-D figure's two episodes (CAPE and MPD, every plan recorded) on benchmark episode `seed`."""
+    inference = config.get("inference", {})
+    return [dataclasses.replace(job, inference=dict(inference))
+            for job in _figure_jobs(config["trajectory_figure"]["task"], seed)]
+
+
+def choose_figure_episode(records: list[dict], task: str) -> tuple[int, str]:
+    """The figure episode for `"seed": "auto"`, by a rule that reads outcomes only, and why it was chosen.
+
+    The paper's figure shows CAPE's plan leaving clutter that MPD's plan runs into, so the rule takes the
+    first Table I episode of `task` on which CAPE succeeded and MPD collided; failing that, the first on
+    which CAPE succeeded; failing that, the first episode.
+    """
+    table = [r for r in records if r["study"] == "table" and r["task"] == task]
+    if not table:
+        raise ValueError(f"trajectory_figure.seed: 'auto' needs Table I episodes of {task!r}, the run has none")
+    outcome = {(r["method"], r["seed"]): r["outcome"] for r in table}
+    seeds = sorted({r["seed"] for r in table})
+    rules = (("the first where CAPE succeeded and MPD collided",
+              lambda s: outcome.get(("CAPE", s)) == "success" and outcome.get(("MPD", s)) == "collision"),
+             ("the first where CAPE succeeded (MPD never collided where it did)",
+              lambda s: outcome.get(("CAPE", s)) == "success"))
+    for why, rule in rules:
+        chosen = [s for s in seeds if rule(s)]
+        if chosen:
+            return chosen[0], why
+    return seeds[0], "the first episode (CAPE succeeded in none)"
 
 
 def _run(command: list[str], log_path: Path) -> None:
@@ -100,23 +136,39 @@ def _run(command: list[str], log_path: Path) -> None:
             raise SystemExit(f"stage failed ({process.returncode}): {' '.join(command)}; log: {log_path}")
 
 
-def make_data(config: dict, out: Path) -> Path:
+class StageClock:
+    """Wall time per stage in `out/stage_times.json`, so a resumed run still reports what each stage took."""
+
+    def __init__(self, out: Path):
+        self.path = out / STAGE_TIMES
+        self.times: dict[str, float] = json.loads(self.path.read_text()) if self.path.exists() else {}
+
+    def record(self, stage: str, started: float, accumulate: bool = False) -> None:
+        """Stores the time since `started`; `accumulate` adds it to earlier invocations' (evaluation resumes)."""
+        seconds = time.perf_counter() - started + (self.times.get(stage, 0.0) if accumulate else 0.0)
+        self.times[stage] = round(seconds, 1)
+        self.path.write_text(json.dumps(self.times, indent=2))
+
+
+def make_data(config: dict, out: Path) -> tuple[Path, bool]:
+    """The RRT dataset under `out/dataset`, and whether it was made now (False: an earlier run's)."""
     root = out / "dataset"
     if (root / "meta" / "info.json").exists():
         print(f"[data] reusing {root}")
-        return root
+        return root, False
     data = config["data"]
     _run([sys.executable, "-m", "lerobot_cape.data.make_dataset", "--num-trajectories", str(data["num_trajectories"]),
           "--root", str(root), "--seed", str(data["seed"])], out / "make_dataset.log")
-    return root
+    return root, True
 
 
-def train(config: dict, out: Path, dataset_root: Path) -> Path:
+def train(config: dict, out: Path, dataset_root: Path) -> tuple[Path, bool]:
+    """The checkpoint `lerobot-train` leaves under `out/train`, and whether it was trained now."""
     train_dir = out / "train"
     checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
     if checkpoint.exists():
         print(f"[train] reusing {checkpoint}")
-        return checkpoint
+        return checkpoint, False
     if train_dir.exists():  # an interrupted run: lerobot-train refuses an existing output dir
         shutil.move(train_dir, out / f"train.interrupted.{int(time.time())}")
     t = config["train"]
@@ -127,7 +179,7 @@ def train(config: dict, out: Path, dataset_root: Path) -> Path:
           f"--batch_size={t['batch_size']}", f"--seed={t['seed']}", f"--num_workers={t.get('num_workers', 1)}",
           "--wandb.enable=false", f"--log_freq={t.get('log_freq', 100)}", f"--save_freq={t['steps']}",
           f"--output_dir={train_dir}", *flags], out / "train.log")
-    return checkpoint
+    return checkpoint, True
 
 
 def _job_worker(policy_path: str, job: Job, out: str, env_kwargs: dict) -> tuple[str, int, float]:
@@ -138,10 +190,12 @@ def _job_worker(policy_path: str, job: Job, out: str, env_kwargs: dict) -> tuple
     return job.name, len(records), time.perf_counter() - started
 
 
-def evaluate(config: dict, out: Path, policy_path: Path, workers: int) -> None:
-    jobs = [j for j in plan_jobs(config) if not _job_done(out, j)]
+def evaluate(jobs: list[Job], config: dict, out: Path, policy_path: Path, workers: int) -> None:
+    jobs = [j for j in jobs if not _job_done(out, j)]
     total = sum(len(j.episodes) for j in jobs)
     print(f"[eval] {len(jobs)} jobs, {total} episodes, {workers} worker(s)", flush=True)
+    if not jobs:
+        return
     started, finished = time.perf_counter(), 0
     env_kwargs = config.get("env", {})
     # Longest jobs first so the two workers finish together; spawn keeps EGL and torch state per process.
@@ -179,18 +233,31 @@ def main(argv: list[str] | None = None) -> None:
     split = layout_split()
     print(f"[cape-reproduce] config {config_path.name}, {split} layouts: {config.get('description', '')}", flush=True)
 
-    stage_times = {}
+    clock = StageClock(args.out)
     started = time.perf_counter()
     if args.policy_path:
         policy_path = args.policy_path
     else:
-        dataset_root = make_data(config, args.out)
-        stage_times["data_s"] = round(time.perf_counter() - started, 1)
-        policy_path = train(config, args.out, dataset_root)
-        stage_times["train_s"] = round(time.perf_counter() - started - stage_times["data_s"], 1)
-    eval_started = time.perf_counter()
-    evaluate(config, args.out, policy_path, args.workers)
-    stage_times["eval_s"] = round(time.perf_counter() - eval_started, 1)
+        stage_started = time.perf_counter()
+        dataset_root, made = make_data(config, args.out)
+        if made:
+            clock.record("data_s", stage_started)
+        stage_started = time.perf_counter()
+        policy_path, trained = train(config, args.out, dataset_root)
+        if trained:
+            clock.record("train_s", stage_started)
+    stage_started = time.perf_counter()
+    evaluate(plan_jobs(config), config, args.out, policy_path, args.workers)
+    figure = config.get("trajectory_figure")
+    figure_seed = figure and figure["seed"]
+    if figure and figure["seed"] == FIGURE_AUTO:
+        from lerobot_cape.evaluation.report import load_records
+
+        records = [r for r in load_records(args.out) if r.get("inference", {}) == config.get("inference", {})]
+        figure_seed, why = choose_figure_episode(records, figure["task"])
+        print(f"[eval] trajectory figure: {figure['task']} episode {figure_seed}, {why}", flush=True)
+        evaluate(figure_jobs(config, figure_seed), config, args.out, policy_path, args.workers)
+    clock.record("eval_s", stage_started, accumulate=True)
 
     from lerobot_cape.evaluation.report import write_report
 
@@ -201,9 +268,13 @@ def main(argv: list[str] | None = None) -> None:
         "settings": config,
         "policy_path": str(policy_path),
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.platform()}",
-        "wall_time_s": round(time.perf_counter() - started, 1),
-        **stage_times,
+        # Every stage's own time, summed over the invocations that ran it (a resumed run reuses stages).
+        **({"eval_s": clock.times["eval_s"]} if args.policy_path else clock.times),
+        "wall_time_s": round(sum(clock.times[k] for k in clock.times if not args.policy_path or k == "eval_s"), 1),
+        "this_invocation_s": round(time.perf_counter() - started, 1),
     }
+    if figure:
+        run_info["trajectory_figure"] = {"task": figure["task"], "seed": figure_seed}
     print(write_report(args.out, run_info))
     print(f"[cape-reproduce] results in {args.out.resolve()} (results.md, results.json, *.png, videos/)")
 

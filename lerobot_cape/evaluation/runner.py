@@ -48,6 +48,7 @@ class EpisodeRecord:
     executed: list[list[float]] | None = None  # TCP positions, only when plans are recorded
     plans: list[list[list[float]]] | None = None  # every planned trajectory's positions
     obstacle_points: list[list[float]] | None = None  # a subsample of the first cloud, for figures
+    obstacles: list[dict] | None = None  # the layout's obstacles (kind, position, size, yaw), for figures
 
 
 def load_policy(policy_path: str | Path, env_cfg, overrides: dict):
@@ -115,6 +116,7 @@ def _run_episode(env, policy, preprocessor, postprocessor, env_preprocessor, env
     frames = [env.call("render")[0]] if render else []
     positions = [observation[ENV_STATE][0, :3].copy()]
     cloud = observation[ENV_POINT_CLOUD][0][observation[ENV_POINT_CLOUD_MASK][0] > 0.5]
+    obstacles = [asdict(o) for o in env.call("layout")[0].obstacles] if job.record_plans else None
     plans = []
     max_steps = env.call("_max_episode_steps")[0]
     started = time.perf_counter()
@@ -164,5 +166,6 @@ def _run_episode(env, policy, preprocessor, postprocessor, env_preprocessor, env
         executed=[p.tolist() for p in positions] if job.record_plans else None,
         plans=plans if job.record_plans else None,
         obstacle_points=cloud[:: max(1, len(cloud) // 600)].tolist() if job.record_plans else None,
+        obstacles=obstacles,
     )
     return record, frames

@@ -4,7 +4,7 @@ import pytest
 
 from lerobot_cape.evaluation.methods import METHODS, TABLE_CELLS
 from lerobot_cape.evaluation.report import summarise, table_one
-from lerobot_cape.evaluation.reproduce import plan_jobs, spread_episodes
+from lerobot_cape.evaluation.reproduce import choose_figure_episode, figure_jobs, plan_jobs, spread_episodes
 
 
 def test_a_full_cell_covers_every_benchmark_episode_once():
@@ -75,3 +75,29 @@ def test_shared_inference_settings_reach_every_job_and_a_sweep_keeps_its_own_val
     assert {j.settings["guidance_scale"] for j in jobs if j.study == "lambda"} == {0.5}
     plain = {j.name for j in plan_jobs({k: v for k, v in config.items() if k != "inference"})}
     assert not plain & {j.name for j in jobs}  # other shared settings never reuse these results
+
+
+def _outcomes(task, **by_method):
+    return [{"study": "table", "method": method, "task": task, "seed": seed, "outcome": outcome}
+            for method, outcomes in by_method.items() for seed, outcome in outcomes.items()]
+
+
+def test_the_auto_figure_episode_is_the_first_where_cape_succeeds_and_mpd_collides():
+    records = _outcomes("hard_full", CAPE={0: "collision", 5: "success", 9: "success"},
+                        MPD={0: "collision", 5: "success", 9: "collision"})
+    records += _outcomes("easy_full", CAPE={1: "success"}, MPD={1: "collision"})  # another cell: ignored
+    assert choose_figure_episode(records, "hard_full")[0] == 9
+    no_contrast = _outcomes("hard_full", CAPE={0: "collision", 5: "success"}, MPD={0: "collision", 5: "success"})
+    assert choose_figure_episode(no_contrast, "hard_full")[0] == 5
+    assert choose_figure_episode(_outcomes("hard_full", CAPE={3: "collision"}), "hard_full")[0] == 3
+    with pytest.raises(ValueError, match="trajectory_figure"):
+        choose_figure_episode(records, "medium_wrist")
+
+
+def test_an_auto_figure_waits_for_the_table_and_then_records_both_methods_plans():
+    config = {"table": {"episodes": 2, "tasks": ["hard_full"]}, "inference": {"guidance_scale": 0.05},
+              "trajectory_figure": {"task": "hard_full", "seed": "auto"}}
+    assert not [j for j in plan_jobs(config) if j.study == "trajectories"]
+    jobs = figure_jobs(config, 9)
+    assert {j.method for j in jobs} == {"CAPE", "MPD"}
+    assert all(j.episodes == (9,) and j.record_plans and j.settings["guidance_scale"] == 0.05 for j in jobs)

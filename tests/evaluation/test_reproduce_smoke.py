@@ -42,8 +42,8 @@ def test_every_method_ran_the_same_episodes_and_each_is_accounted_for(smoke_resu
         cell = row["cells"]["concept_full"]
         assert cell["episodes"] == episodes
         assert cell["SR"] + cell["CR"] + cell["NCR"] == pytest.approx(1.0)
-    assert results["episodes"] == episodes * len(METHODS)
-    lines = [json.loads(line) for path in (smoke_results / "episodes").glob("*.jsonl")
+    assert results["episodes"] == episodes * len(METHODS) + 2  # + the trajectory figure's CAPE and MPD
+    lines = [json.loads(line) for path in (smoke_results / "episodes").glob("table-*.jsonl")
              for line in path.read_text().splitlines()]
     assert len(lines) == episodes * len(METHODS)
     assert all(r["outcome"] in {"success", "collision", "not_completed"} for r in lines)
@@ -61,15 +61,35 @@ def test_refining_methods_report_a_refinement_frequency_and_mpd_does_not(smoke_r
 
 def test_a_video_is_written_per_requested_episode(smoke_results):
     videos = sorted((smoke_results / "videos").glob("*.mp4"))
-    assert len(videos) == len(METHODS)  # videos: 1 per method in the smoke config
+    # videos: 1 per method in the smoke config, and one per method of the trajectory figure
+    assert len(videos) == len(METHODS) + 2
     assert all(v.stat().st_size > 1000 for v in videos)
+
+
+def test_the_trajectory_figure_replays_a_table_episode_with_every_plan(smoke_results):
+    run = json.loads((smoke_results / "results.json").read_text())["run"]
+    figure = run["trajectory_figure"]
+    table_seeds = json.loads((smoke_results / "results.json").read_text())["table_one"]["CAPE"]["cells"]
+    assert figure["seed"] in table_seeds[figure["task"]]["seeds"]
+    assert (smoke_results / f"trajectories_{figure['task']}.png").stat().st_size > 10_000
+    for method in ("CAPE", "MPD"):
+        (path,) = (smoke_results / "episodes").glob(f"trajectories-{method}-*.jsonl")
+        record = json.loads(path.read_text())
+        assert record["seed"] == figure["seed"] and record["obstacles"]
+        assert len(record["plans"]) == record["steps"] and len(record["executed"]) == record["steps"] + 1
 
 
 def test_a_rerun_reuses_finished_stages_and_keeps_the_results(smoke_results):
     before = {p.name: p.read_text() for p in (smoke_results / "episodes").glob("*.jsonl")}
+    run_before = json.loads((smoke_results / "results.json").read_text())["run"]
     command = [sys.executable, "-m", "lerobot_cape.evaluation.reproduce",
                "--config", str(CONFIG_DIR / "reproduce_smoke.json"), "--out", str(smoke_results)]
     completed = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert completed.returncode == 0, completed.stderr[-4000:]
     assert "[data] reusing" in completed.stdout and "[train] reusing" in completed.stdout
     assert {p.name: p.read_text() for p in (smoke_results / "episodes").glob("*.jsonl")} == before
+    run_after = json.loads((smoke_results / "results.json").read_text())["run"]
+    # the reused stages keep the times they took; the evaluation's time adds up over invocations
+    assert (run_after["data_s"], run_after["train_s"]) == (run_before["data_s"], run_before["train_s"]) > (0, 0)
+    assert run_after["eval_s"] >= run_before["eval_s"]
+    assert run_after["this_invocation_s"] < run_before["this_invocation_s"]
