@@ -1,8 +1,8 @@
 """How far the executed TCP path strays from the plan being executed (the README's tracking figures).
 
 Runs benchmark episodes with every plan recorded and measures, after each control step, the distance
-from the TCP to the polyline of the plan that step executed, and the spacing of the first plan's
-waypoints. A collision whose last steps are centimetres off the plan is the controller cutting a
+from the TCP to the polyline of the plan that step executed, how far the TCP moved in that step, and
+the widest gap between consecutive waypoints of every plan executed. A collision whose last steps are centimetres off the plan is the controller cutting a
 corner of a plan it could not follow in one step, not the plan running into the obstacle.
 
     python examples/tracking_error.py --policy-path results_full/train/checkpoints/last/pretrained_model \

@@ -13,10 +13,14 @@ from lerobot_cape.evaluation.methods import METHODS, PAPER_TABLE, TABLE_CELLS
 OUTCOMES = ("success", "collision", "not_completed")
 
 
-def load_records(results_dir: Path) -> list[dict]:
+def load_records(results_dir: Path, inference: dict | None = None) -> list[dict]:
+    """Every episode record in `results_dir`; with `inference`, only those run with these shared settings
+    (an earlier run into the same folder with other settings is left out)."""
     records = []
     for path in sorted((results_dir / "episodes").glob("*.jsonl")):
         records += [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    if inference is not None:
+        records = [r for r in records if r.get("inference", {}) == inference]
     return records
 
 
@@ -244,11 +248,9 @@ def plot_trajectories_3d(records: list[dict], path: Path, task: str, seed: int) 
 
 def write_report(results_dir: Path, run_info: dict) -> str:
     """Writes results.json, results.md and the plots; returns the Markdown."""
-    # Only this run's shared settings: an earlier run into the same folder with others is left out.
-    inference = run_info.get("settings", {}).get("inference", {})
     figure = run_info.get("trajectory_figure")
-    records = [r for r in load_records(results_dir) if r.get("inference", {}) == inference
-               and (r["study"] != "trajectories" or (figure and (r["task"], r["seed"]) == (figure["task"], figure["seed"])))]
+    records = [r for r in load_records(results_dir, run_info.get("settings", {}).get("inference", {}))
+               if r["study"] != "trajectories" or (figure and (r["task"], r["seed"]) == (figure["task"], figure["seed"]))]
     table = table_one(records)
     markdown = ["# CAPE reproduction: results", "", "## Table I", "", table_one_markdown(table),
                 "", "## Collisions: hand or arm", "", collisions_markdown(table)]

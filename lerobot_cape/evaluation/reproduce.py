@@ -44,7 +44,8 @@ def plan_jobs(config: dict) -> list[Job]:
 
     `config["inference"]` (optional) holds policy settings every job shares, e.g. the guidance space and
     strength chosen on validation layouts; a study's own settings (the swept lambda, m, delta, chi) win.
-    A trajectory figure with `"seed": "auto"` is left out: `figure_jobs` plans it from Table I's outcomes.
+    The trajectory figure is left out: `figure_jobs` plans it once Table I has run (its `"seed": "auto"`
+    reads Table I's outcomes).
     """
     inference = config.get("inference", {})
     return [dataclasses.replace(job, inference=dict(inference)) for job in _study_jobs(config)]
@@ -79,22 +80,14 @@ def _study_jobs(config: dict) -> list[Job]:
         for chi in sweep["values"]:
             jobs.append(Job("CAPE", sweep["task"], spread_episodes(sweep["episodes"]),
                             {**METHODS["CAPE"], "chi": chi}, "chi"))
-    figure = config.get("trajectory_figure")
-    if figure and figure["seed"] != FIGURE_AUTO:  # "auto" is planned once Table I has run
-        jobs += _figure_jobs(figure["task"], figure["seed"])
     return jobs
-
-
-def _figure_jobs(task: str, seed: int) -> list[Job]:
-    return [Job(method, task, (seed,), dict(METHODS[method]), "trajectories", videos=1, record_plans=True,
-                tag=f"episode{seed}") for method in ("CAPE", "MPD")]
 
 
 def figure_jobs(config: dict, seed: int) -> list[Job]:
     """The 3-D figure's two episodes (CAPE and MPD, every plan recorded) on benchmark episode `seed`."""
-    inference = config.get("inference", {})
-    return [dataclasses.replace(job, inference=dict(inference))
-            for job in _figure_jobs(config["trajectory_figure"]["task"], seed)]
+    task, inference = config["trajectory_figure"]["task"], config.get("inference", {})
+    return [Job(method, task, (seed,), dict(METHODS[method]), "trajectories", videos=1, record_plans=True,
+                inference=dict(inference), tag=f"episode{seed}") for method in ("CAPE", "MPD")]
 
 
 def choose_figure_episode(records: list[dict], task: str) -> tuple[int, str]:
@@ -249,18 +242,20 @@ def main(argv: list[str] | None = None) -> None:
     stage_started = time.perf_counter()
     evaluate(plan_jobs(config), config, args.out, policy_path, args.workers)
     figure = config.get("trajectory_figure")
-    figure_seed = figure and figure["seed"]
-    if figure and figure["seed"] == FIGURE_AUTO:
-        from lerobot_cape.evaluation.report import load_records
+    if figure:
+        figure_seed, why = figure["seed"], "set in the config"
+        if figure_seed == FIGURE_AUTO:
+            from lerobot_cape.evaluation.report import load_records
 
-        records = [r for r in load_records(args.out) if r.get("inference", {}) == config.get("inference", {})]
-        figure_seed, why = choose_figure_episode(records, figure["task"])
+            records = load_records(args.out, config.get("inference", {}))
+            figure_seed, why = choose_figure_episode(records, figure["task"])
         print(f"[eval] trajectory figure: {figure['task']} episode {figure_seed}, {why}", flush=True)
         evaluate(figure_jobs(config, figure_seed), config, args.out, policy_path, args.workers)
     clock.record("eval_s", stage_started, accumulate=True)
 
     from lerobot_cape.evaluation.report import write_report
 
+    stages = {"eval_s": clock.times["eval_s"]} if args.policy_path else dict(clock.times)
     run_info = {
         "command": " ".join(["cape-reproduce", *(argv if argv is not None else sys.argv[1:])]),
         "config": config_path.name,
@@ -269,8 +264,8 @@ def main(argv: list[str] | None = None) -> None:
         "policy_path": str(policy_path),
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.platform()}",
         # Every stage's own time, summed over the invocations that ran it (a resumed run reuses stages).
-        **({"eval_s": clock.times["eval_s"]} if args.policy_path else clock.times),
-        "wall_time_s": round(sum(clock.times[k] for k in clock.times if not args.policy_path or k == "eval_s"), 1),
+        **stages,
+        "wall_time_s": round(sum(stages.values()), 1),
         "this_invocation_s": round(time.perf_counter() - started, 1),
     }
     if figure:
