@@ -54,7 +54,7 @@ def main() -> None:
     observation, _ = robot.reset(seed=args.seed)
     goal = observation["goal"]  # your task's goal pose
     obstacle_points = observation["point_cloud"][observation["point_cloud_mask"] > 0]  # your camera's points
-    for step in range(200):  # 20 s at 10 Hz
+    for step in range(200):  # noqa: B007 (20 s at 10 Hz; `step` is reported after the loop)
         cloud, mask = pad_cloud(obstacle_points)
         batch = preprocessor({
             OBS_STATE: torch.from_numpy(observation["agent_pos"]).float(),  # current end-effector pose

@@ -21,6 +21,15 @@ def matrix_to_rot6d(matrix: np.ndarray) -> np.ndarray:
     return np.concatenate([matrix[..., :, 0], matrix[..., :, 1]], axis=-1)
 
 
+def degenerate_rot6d(rot6d: np.ndarray) -> np.ndarray:
+    """(..., 6) -> (...) bool, True where a column is zero or the two are parallel: Gram-Schmidt then has
+    no direction to keep, so the 6-D form names no rotation."""
+    rot6d = np.asarray(rot6d, dtype=np.float64)
+    first, second = rot6d[..., :3], rot6d[..., 3:6]
+    norms = np.linalg.norm(first, axis=-1) * np.linalg.norm(second, axis=-1)
+    return (norms < 1e-12) | (np.linalg.norm(np.cross(first, second), axis=-1) < 1e-6 * norms)
+
+
 def rot6d_to_matrix(rot6d: np.ndarray) -> np.ndarray:
     """(..., 6) -> (..., 3, 3) by Gram-Schmidt; the inverse of `matrix_to_rot6d` on rotations."""
     rot6d = np.asarray(rot6d, dtype=np.float64)
@@ -70,13 +79,13 @@ def matrix_to_quat(matrix: np.ndarray) -> np.ndarray:
             out[i] = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
         else:
             k = int(np.argmax(np.diag(r)))
-            j, l = (k + 1) % 3, (k + 2) % 3
-            s = 2.0 * np.sqrt(1.0 + r[k, k] - r[j, j] - r[l, l])
+            j, n = (k + 1) % 3, (k + 2) % 3
+            s = 2.0 * np.sqrt(1.0 + r[k, k] - r[j, j] - r[n, n])
             q = np.empty(4)
-            q[0] = (r[l, j] - r[j, l]) / s
+            q[0] = (r[n, j] - r[j, n]) / s
             q[1 + k] = 0.25 * s
             q[1 + j] = (r[j, k] + r[k, j]) / s
-            q[1 + l] = (r[l, k] + r[k, l]) / s
+            q[1 + n] = (r[n, k] + r[k, n]) / s
             out[i] = q
     out *= np.where(out[:, :1] < 0, -1.0, 1.0)
     return out.reshape(m.shape[:-2] + (4,))
@@ -100,7 +109,7 @@ def euler_to_matrix(euler: np.ndarray, order: str = "xyz") -> np.ndarray:
     if euler.shape[-1] != 3:
         raise ValueError(f"euler: expected shape (..., 3), got {euler.shape}")
     result = np.broadcast_to(np.eye(3), euler.shape[:-1] + (3, 3)).copy()
-    for axis, angle in zip(axes, np.moveaxis(euler, -1, 0)):
+    for axis, angle in zip(axes, np.moveaxis(euler, -1, 0), strict=False):
         rotation = _axis_rotation(axis, angle)
         result = rotation @ result if order.islower() else result @ rotation
     return result

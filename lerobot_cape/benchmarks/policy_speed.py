@@ -1,32 +1,49 @@
 """Planning speed of the `cape` policy on this machine: prints figures, asserts nothing.
 
 Batch 1, a 2048-point obstacle cloud, fixed seeds; a randomly initialised network of the default size, or
-a checkpoint (`--checkpoint <pretrained_model dir>`). Reports one CAPE refinement (delta network passes),
-the first plan (T passes), one MPD+Refine re-plan (T passes), and the CAPE / MPD+Refine frequency ratio
-(bounded by T / delta). Wall time is measured around `select_action` calls that (re)plan, as read from
-`policy.first_plan_wall_times` / `policy.refinement_wall_times`.
+a checkpoint (`--checkpoint <pretrained_model dir>`). Reports, for the rows of Table I ("CAPE (paper)",
+"CAPE", "MPD+Refine" with their inference settings from `evaluation.methods`): the median and mean
+refinement (CAPE (paper): delta network passes; CAPE: the same plus the prior-quality check and, where it
+fires, its escalations; MPD+Refine: K plans from noise, T passes), the first plan, and the CAPE /
+MPD+Refine ratio of mean refinement times. Wall time is measured around `select_action` calls that
+(re)plan, as read from `policy.first_plan_wall_times` / `policy.refinement_wall_times`.
+
+The escalation path: the check alone, and each rung of the ladder (K candidates in one batched call,
+beside K separate calls for comparison), timed directly on the same observation, since how often the
+check fires depends on the scene and the network.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import statistics
+import time
 
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from lerobot_cape.constants import ACTION, OBS_GOAL, OBS_POINT_CLOUD, OBS_POINT_CLOUD_MASK, OBS_STATE, POSE_DIM
+from lerobot_cape.constants import (
+    ACTION,
+    OBS_GOAL,
+    OBS_POINT_CLOUD,
+    OBS_POINT_CLOUD_MASK,
+    OBS_STATE,
+    POSE_DIM,
+)
+from lerobot_cape.evaluation.methods import METHODS
 from lerobot_cape.policy.configuration_cape import CapeConfig
 from lerobot_cape.policy.modeling_cape import CapePolicy
+from lerobot_cape.policy.planning import batched_candidates
 
 # A workspace like the benchmark's (metres): the action statistics a random network is given.
 _WORKSPACE_LOW = [0.2, -0.4, 0.0] + [-1.0] * 6
 _WORKSPACE_HIGH = [0.8, 0.4, 0.3] + [1.0] * 6
 
 
-def _random_policy(planner: str) -> CapePolicy:
-    config = CapeConfig(device="cpu", push_to_hub=False, planner=planner)
+def _random_policy(settings: dict) -> CapePolicy:
+    config = CapeConfig(device="cpu", push_to_hub=False, **settings)
     pose = PolicyFeature(type=FeatureType.STATE, shape=(POSE_DIM,))
     config.input_features = {OBS_STATE: pose, OBS_GOAL: pose}
     config.output_features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(POSE_DIM,))}
@@ -35,20 +52,25 @@ def _random_policy(planner: str) -> CapePolicy:
     return CapePolicy(config, dataset_stats=stats).eval()
 
 
-def _load_policy(checkpoint: str | None, planner: str) -> CapePolicy:
+def _load_policy(checkpoint: str | None, method: str) -> CapePolicy:
+    """The policy of Table I's row `method` (its inference settings over the checkpoint's)."""
+    settings = METHODS[method]
     if checkpoint is None:
-        return _random_policy(planner)
-    policy = CapePolicy.from_pretrained(checkpoint)
-    policy.config.planner = planner
-    policy.reset()
-    return policy
+        return _random_policy(settings)
+    # The row's settings go through the config's own checks (dataclasses.replace runs __post_init__).
+    config = dataclasses.replace(CapeConfig.from_pretrained(checkpoint), **settings)
+    return CapePolicy.from_pretrained(checkpoint, config=config).eval()
 
 
 def _observation(points: int) -> dict[str, torch.Tensor]:
     generator = torch.Generator().manual_seed(1)
     # Normalised start and goal (both inside the workspace); a slab of obstacles between them, metres.
-    state = torch.full((1, POSE_DIM), -0.5)
-    goal = torch.full((1, POSE_DIM), 0.5)
+    # (The slab spans the straight line from start to goal: a random network's plans run through it.)
+    # The gripper pointing down (rotation columns (1, 0, 0), (0, -1, 0); the rotation's normalised range
+    # is [-1, 1], so they read the same normalised).
+    down = torch.tensor([[1.0, 0.0, 0.0, 0.0, -1.0, 0.0]])
+    state = torch.cat([torch.full((1, 3), -0.5), down], dim=1)
+    goal = torch.cat([torch.full((1, 3), 0.5), down], dim=1)
     cloud = torch.rand(1, points, 3, generator=generator) * torch.tensor([0.1, 0.4, 0.3])
     cloud += torch.tensor([0.45, -0.2, 0.0])
     return {
@@ -74,6 +96,41 @@ def measure(policy: CapePolicy, observation: dict, episodes: int, steps: int) ->
     return list(policy.first_plan_wall_times), list(policy.refinement_wall_times)
 
 
+def _timed_ms(function, repeats: int) -> float:
+    """Median wall time (ms) of `function()` over `repeats` calls, after one warm-up call."""
+    function()
+    times = []
+    for _ in range(repeats):
+        begin = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - begin)
+    return statistics.median(times) * 1000
+
+
+def measure_escalation(policy: CapePolicy, observation: dict, repeats: int) -> list[tuple[str, float]]:
+    """(label, median ms) for the check and each rung of the ladder, batched and as separate calls."""
+    ladder = policy.model.escalation_ladder()
+    if ladder is None:
+        return []
+    torch.manual_seed(0)
+    with torch.inference_mode():
+        context, cloud = policy._observe(observation, history=None)
+        denoiser, horizon = policy.model.denoiser(), policy.config.horizon
+        prior = batched_candidates(denoiser, context, cloud, 1, policy.config.num_diffusion_steps, horizon)[:, 0]
+        figures = [("prior-quality check", _timed_ms(lambda: ladder.check.fires(prior, cloud), repeats))]
+        k = ladder.candidates
+        for level in ladder.levels:
+            if level < policy.config.num_diffusion_steps and policy.config.planner != "cape":
+                continue  # re-noised rungs are CAPE's (the ladder skips them for plans from noise)
+            kind = "fresh plans from noise" if level == policy.config.num_diffusion_steps else f"re-noised to {level}"
+            rung = lambda n, level=level: batched_candidates(  # noqa: E731
+                denoiser, context, cloud, n, level, horizon, prior, policy.config.m, policy.config.prior_resampling
+            )
+            figures.append((f"rung {kind}, {k} candidates in one call", _timed_ms(lambda rung=rung: rung(k), repeats)))
+            figures.append((f"rung {kind}, {k} separate calls", k * _timed_ms(lambda rung=rung: rung(1), repeats)))
+    return figures
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", default=None, help="a pretrained_model directory (default: random)")
@@ -89,26 +146,25 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
 
     observation = _observation(args.points)
-    cape_first, cape_refinements = measure(
-        _load_policy(args.checkpoint, "cape"), observation, args.episodes, args.steps
-    )
-    _, mpd_refinements = measure(
-        _load_policy(args.checkpoint, "mpd_refine"), observation, args.episodes, args.steps
-    )
-    config = _load_policy(args.checkpoint, "cape").config
-
-    cape_ms = statistics.median(cape_refinements) * 1000
-    mpd_ms = statistics.median(mpd_refinements) * 1000
-    first_ms = statistics.median(cape_first) * 1000
     print(f"torch threads: {torch.get_num_threads()}, 1-min load average {os.getloadavg()[0]:.2f}, batch 1, "
           f"{args.points} points, network: {'checkpoint ' + args.checkpoint if args.checkpoint else 'random, default size'}")
-    print(f"T = {config.num_diffusion_steps}, delta = {config.delta}, m = {config.m}, chi = {config.chi}")
-    print(f"CAPE refinement:        {cape_ms:8.2f} ms  ({1000 / cape_ms:7.1f} Hz, target >= 100 Hz), "
-          f"median of {len(cape_refinements)}")
-    print(f"CAPE first plan:        {first_ms:8.2f} ms  (target <= 100 ms), median of {len(cape_first)}")
-    print(f"MPD+Refine refinement:  {mpd_ms:8.2f} ms  ({1000 / mpd_ms:7.1f} Hz), median of {len(mpd_refinements)}")
-    print(f"ratio CAPE / MPD+Refine frequency: {mpd_ms / cape_ms:5.2f} "
-          f"(limit T / delta = {config.num_diffusion_steps / config.delta:.1f})")
+    means = {}
+    for method in ("CAPE (paper)", "CAPE", "MPD+Refine"):
+        policy = _load_policy(args.checkpoint, method)
+        first, refinements = measure(policy, observation, args.episodes, args.steps)
+        c = policy.config
+        median_ms, means[method] = statistics.median(refinements) * 1000, statistics.mean(refinements) * 1000
+        fired = sum(r > 0 for r in policy.refinement_rungs)
+        check = f", check fired on {fired}/{len(policy.refinement_rungs)}" if c.prior_check else ""
+        print(f"{method:13s} T = {c.num_diffusion_steps}, delta = {c.delta}, m = {c.m}, chi = {c.chi}, "
+              f"geometry {c.collision_geometry}, best of {c.plan_candidates} plans from noise{check}")
+        print(f"  refinement: median {median_ms:8.2f} ms ({1000 / median_ms:7.1f} Hz, target >= 100 Hz for CAPE), "
+              f"mean {means[method]:8.2f} ms, of {len(refinements)}")
+        print(f"  first plan: median {statistics.median(first) * 1000:8.2f} ms, of {len(first)}")
+        for label, ms in measure_escalation(policy, observation, repeats=args.episodes):
+            print(f"  escalation path, {label:55s} {ms:8.2f} ms")
+    for method in ("CAPE (paper)", "CAPE"):
+        print(f"mean refinement {method} / MPD+Refine: {means[method] / means['MPD+Refine']:5.3f} (target <= 0.25)")
 
 
 if __name__ == "__main__":

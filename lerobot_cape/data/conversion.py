@@ -122,7 +122,7 @@ def episode_frames(poses: np.ndarray) -> list[dict]:
     actions = np.concatenate([poses[1:], poses[-1:]])
     return [
         {OBS_STATE: state, OBS_GOAL: poses[-1], ACTION: action, "task": TASK_DESCRIPTION}
-        for state, action in zip(poses, actions)
+        for state, action in zip(poses, actions, strict=False)
     ]
 
 
@@ -141,7 +141,10 @@ def write_dataset(
     """`root` must not exist yet (LeRobot refuses to overwrite a dataset)."""
     # One "Map" bar per saved episode from Hugging Face `datasets` would drown our own bar.
     disable_progress_bar()
-    dataset = LeRobotDataset.create(repo_id, fps=FPS, features=dataset_features(), root=root, use_videos=False)
+    # pyav named outright: there are no videos to decode, and LeRobot's default probe for torchcodec
+    # prints a long traceback wherever FFmpeg's shared libraries are missing.
+    dataset = LeRobotDataset.create(repo_id, fps=FPS, features=dataset_features(), root=root, use_videos=False,
+                                    video_backend="pyav")
     for poses in tqdm(episodes, total=total, disable=not show_progress, unit="traj"):
         for frame in episode_frames(poses):
             dataset.add_frame(frame)

@@ -10,11 +10,13 @@ main process, so the files are identical for a seed whatever the number of worke
 
 Options: `--planner RRT|RRTConnect` (default RRT, the paper's), `--no-simplify` (keep RRT's raw
 paths with their random detours; by default they are shortcut, see `lerobot_cape.robot.planning`),
-`--workers`, `--repo-id`, `--no-plot`.
+`--workers`, `--repo-id`, `--no-plot`, `--push-to-hub <owner>/<name>` (off by default: uploads the
+finished dataset under that repo id with LeRobot's `push_to_hub`; checked before any planning, so it
+fails at once under `HF_HUB_OFFLINE=1` or without a token instead of after the work).
 
 API: ``make_dataset(num_trajectories, root, seed=0, workers=None, planner="RRT", simplify=True,
-repo_id=..., show_progress=True, plot=True) -> LeRobotDataset``; ``plot_trajectories(poses_list, path)``;
-``main(argv=None)``.
+repo_id=..., show_progress=True, plot=True, push_to_hub=None) -> LeRobotDataset``;
+``check_hub_push(repo_id)``; ``plot_trajectories(poses_list, path)``; ``main(argv=None)``.
 """
 
 from __future__ import annotations
@@ -39,6 +41,32 @@ from lerobot_cape.robot.workspace import MAX_TCP_HEIGHT, TASK_X_RANGE, TASK_Y_RA
 
 PLOT_NAME = "trajectories.png"
 PLOTTED_TRAJECTORIES = 40
+
+
+def check_hub_push(repo_id: str) -> None:
+    """Refuses a push that cannot succeed, before any work: a bad repo id, offline mode, no token."""
+    from huggingface_hub import constants, get_token
+    from huggingface_hub.errors import HFValidationError
+    from huggingface_hub.utils import validate_repo_id
+
+    try:
+        validate_repo_id(repo_id)
+    except HFValidationError as error:
+        raise ValueError(
+            f"push_to_hub: expected a Hub repo id '<owner>/<name>', got {repo_id!r} ({error})"
+        ) from None
+    if repo_id.count("/") != 1:
+        raise ValueError(f"push_to_hub: expected a Hub repo id '<owner>/<name>', got {repo_id!r}")
+    if constants.HF_HUB_OFFLINE:
+        raise ValueError(
+            "push_to_hub: expected access to the Hub, got HF_HUB_OFFLINE=1; unset it to push, or "
+            "push the finished folder later with LeRobotDataset(repo_id, root=...).push_to_hub()"
+        )
+    if get_token() is None:
+        raise ValueError(
+            "push_to_hub: expected a Hugging Face token (`huggingface-cli login` or HF_TOKEN), got none"
+        )
+
 
 def _demonstrations(
     num_trajectories: int, seed: int, workers: int, planner: str, simplify: bool
@@ -86,9 +114,14 @@ def make_dataset(
     repo_id: str = DEFAULT_REPO_ID,
     show_progress: bool = True,
     plot: bool = True,
+    push_to_hub: str | None = None,
 ):
+    """Plans and writes the dataset; `push_to_hub` (a repo id, replacing `repo_id`) uploads it after."""
     if num_trajectories < 1:
         raise ValueError(f"num_trajectories: expected a positive integer, got {num_trajectories}")
+    if push_to_hub is not None:
+        check_hub_push(push_to_hub)
+        repo_id = push_to_hub
     root = Path(root)
     if root.exists():
         raise ValueError(f"root: expected a path that does not exist yet, got existing {root}")
@@ -101,9 +134,13 @@ def make_dataset(
                 plotted.append(demonstration.poses)
             yield demonstration.poses
 
-    dataset = write_dataset(episodes(), root, repo_id=repo_id, show_progress=show_progress, total=num_trajectories)
+    dataset = write_dataset(
+        episodes(), root, repo_id=repo_id, show_progress=show_progress, total=num_trajectories
+    )
     if plot:
         plot_trajectories(plotted, root / PLOT_NAME)
+    if push_to_hub is not None:
+        dataset.push_to_hub()
     return dataset
 
 
@@ -115,15 +152,30 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--workers", type=int, default=None, help="planning processes (default: all cores)")
     parser.add_argument("--planner", choices=["RRT", "RRTConnect"], default="RRT")
     parser.add_argument(
-        "--no-simplify", action="store_true", help="keep RRT's raw paths (random detours) instead of shortcutting them"
+        "--no-simplify",
+        action="store_true",
+        help="keep RRT's raw paths (random detours) instead of shortcutting them",
     )
     parser.add_argument("--repo-id", default=DEFAULT_REPO_ID)
     parser.add_argument("--no-plot", action="store_true")
+    parser.add_argument(
+        "--push-to-hub",
+        metavar="REPO_ID",
+        default=None,
+        help="upload the finished dataset to this Hub repo (<owner>/<name>; used as its repo id)",
+    )
     args = parser.parse_args(argv)
     start = time.perf_counter()
     dataset = make_dataset(
-        args.num_trajectories, args.root, seed=args.seed, workers=args.workers, planner=args.planner,
-        simplify=not args.no_simplify, repo_id=args.repo_id, plot=not args.no_plot,
+        args.num_trajectories,
+        args.root,
+        seed=args.seed,
+        workers=args.workers,
+        planner=args.planner,
+        simplify=not args.no_simplify,
+        repo_id=args.repo_id,
+        plot=not args.no_plot,
+        push_to_hub=args.push_to_hub,
     )
     print(
         f"{dataset.meta.total_episodes} episodes, {dataset.meta.total_frames} frames in {args.root} "

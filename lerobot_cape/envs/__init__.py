@@ -7,7 +7,14 @@ Importing this package registers the Gymnasium ids
 
 import gymnasium as gym
 
-from lerobot_cape.envs.scenes import EVAL_SEED_BASE, N_EPISODES, REGIMES, SCENE_NAMES, benchmark_episode, parse_task
+from lerobot_cape.envs.scenes import (
+    EVAL_SEED_BASE,
+    N_EPISODES,
+    REGIMES,
+    SCENE_NAMES,
+    benchmark_episode,
+    parse_task,
+)
 
 ENTRY_POINT = "lerobot_cape.envs.panda_clutter_env:PandaClutterEnv"
 
@@ -22,7 +29,7 @@ def _register() -> None:
         for regime in REGIMES:
             if gym_id(scene, regime) not in gym.registry:
                 # No max_episode_steps here: the env truncates itself (its `max_episode_steps`
-                # argument) because it must know when an episode ends to write its metrics line.
+                # argument) so that its truncating step reports the outcome "not_completed".
                 gym.register(gym_id(scene, regime), entry_point=ENTRY_POINT, kwargs={"scene": scene, "regime": regime})
 
 

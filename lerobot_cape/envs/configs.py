@@ -24,6 +24,8 @@ from lerobot_cape.constants import (
     POSE_DIM,
 )
 from lerobot_cape.envs import gym_id, parse_task
+from lerobot_cape.envs.metrics import RecordEpisodeMetrics
+from lerobot_cape.envs.scenes import layout_split
 
 
 @EnvConfig.register_subclass("panda_clutter")
@@ -36,8 +38,14 @@ class PandaClutterEnvConfig(EnvConfig):
     max_episode_steps: horizon in 0.1 s control steps (gym `max_episode_steps`).
     point_cloud_size: P, rows of the point cloud (zero padding with mask 0 below P points).
     metrics_path: if set, every finished episode appends one JSON line (outcome, collision, ...)
-        there, the SR / CR / NCR that eval_info.json cannot carry. Users set this for benchmarks.
+        there, the SR / CR / NCR that eval_info.json cannot carry (`metrics.RecordEpisodeMetrics`,
+        which wraps every sub-env). Users set this for benchmarks.
     render_height / render_width: size of `render()` frames (videos).
+    layout_split: "eval" (the benchmark's layouts) or "validation" (other layouts of the same
+        scenes, for choosing settings without looking at the benchmark). Unset: $CAPE_LAYOUT_SPLIT,
+        else "eval"; a value given here wins over the variable, and the resolved split is kept here.
+    front_camera: wrist regime only: the fixed front camera's depth frame (front_camera_height x
+        front_camera_width) is added to the cloud every step too, like the paper's real front + wrist setup.
 
     The point cloud and its mask are FeatureType.ENV: LeRobot hands them to the policy as
     `observation.point_cloud` / `observation.point_cloud_mask`, and a policy whose normalization
@@ -52,6 +60,10 @@ class PandaClutterEnvConfig(EnvConfig):
     render_mode: str = "rgb_array"
     render_height: int = 480
     render_width: int = 640
+    layout_split: str | None = None
+    front_camera: bool = False
+    front_camera_height: int = 240
+    front_camera_width: int = 320
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(
         default_factory=lambda: {
@@ -65,10 +77,23 @@ class PandaClutterEnvConfig(EnvConfig):
 
     def __post_init__(self):
         self.scene, self.regime = parse_task(self.task)
-        if self.point_cloud_size < 1:
-            raise ValueError(f"point_cloud_size: expected a positive int, got {self.point_cloud_size}")
-        if self.max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps: expected a positive int, got {self.max_episode_steps}")
+        self.layout_split = layout_split(self.layout_split)
+        if not isinstance(self.front_camera, bool):
+            raise ValueError(f"front_camera: expected true or false, got {self.front_camera!r}")
+        if self.front_camera and self.regime != "wrist":
+            raise ValueError(f"front_camera: expected a wrist-regime task (<scene>_wrist), got {self.task!r}")
+        for name in (
+            "point_cloud_size",
+            "max_episode_steps",
+            "render_height",
+            "render_width",
+            "front_camera_height",
+            "front_camera_width",
+        ):
+            value = getattr(self, name)
+            # The env checks these too; here a bad value fails before features are built from it.
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}: expected a positive int, got {value!r}")
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(POSE_DIM,)),
             ENV_STATE: PolicyFeature(type=FeatureType.STATE, shape=(POSE_DIM,)),
@@ -90,21 +115,25 @@ class PandaClutterEnvConfig(EnvConfig):
         return {
             "max_episode_steps": self.max_episode_steps,
             "point_cloud_size": self.point_cloud_size,
-            "metrics_path": self.metrics_path,
             "render_mode": self.render_mode,
             "render_height": self.render_height,
             "render_width": self.render_width,
+            "layout_split": self.layout_split,
+            "front_camera": self.front_camera,
+            "front_camera_size": (self.front_camera_height, self.front_camera_width),
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        """LeRobot's default, with two changes.
+        """LeRobot's default, with three changes.
 
         - `gym.make(id, max_episode_steps=...)` would hand the horizon to a TimeLimit wrapper; the
-          env needs it itself (to write its metrics line when it truncates), so it travels in the
-          spec's kwargs.
-        - Each sub-env is wrapped in LeRobot's FreezeAfterEpisodeEnd: the vector env's autoreset
-          would otherwise start unseeded extra episodes after a sub-env finishes, costing
-          simulation and adding lines to the metrics file.
+          env needs it itself (its truncating step reports the outcome "not_completed"), so it
+          travels in the spec's kwargs.
+        - Each sub-env is wrapped in `RecordEpisodeMetrics`, which keeps every episode's record
+          (the runner reads it) and writes it to `metrics_path` when that is set.
+        - Outside that, LeRobot's FreezeAfterEpisodeEnd: the vector env's autoreset would otherwise
+          start unseeded extra episodes after a sub-env finishes, costing simulation and adding
+          records.
         """
         if self.gym_id not in gym.registry:
             importlib.import_module(self.package_name)
@@ -112,7 +141,8 @@ class PandaClutterEnvConfig(EnvConfig):
         spec.kwargs = {**spec.kwargs, **self.gym_kwargs}
 
         def _make_one():
-            return gym.make(spec, disable_env_checker=self.disable_env_checker)
+            return RecordEpisodeMetrics(gym.make(spec, disable_env_checker=self.disable_env_checker),
+                                        self.metrics_path)
 
         env_fns = [freeze_after_episode_end(_make_one) for _ in range(n_envs)]
         if use_async_envs and n_envs > 1:

@@ -60,22 +60,32 @@ def target_xml(grasp_point) -> str:
     )
 
 
-def layout_xml(layout: Layout) -> str:
+def layout_xml(layout: Layout, visual_meshes: bool = False) -> str:
     parts = [scene_camera_xml(), *(obstacle_xml(i, o) for i, o in enumerate(layout.obstacles))]
     parts.append(target_xml(layout.target_position))
-    return panda_scene_xml(extra_worldbody="\n".join(parts))
+    return panda_scene_xml(extra_worldbody="\n".join(parts), visual_meshes=visual_meshes)
 
 
 def obstacles_model(obstacles: tuple[Obstacle, ...]) -> mujoco.MjModel:
     """The robot among `obstacles` alone, for clearance checks while a layout is being drawn."""
     return mujoco.MjModel.from_xml_string(
-        panda_scene_xml(extra_worldbody="\n".join(obstacle_xml(i, o) for i, o in enumerate(obstacles)))
+        panda_scene_xml(
+            extra_worldbody="\n".join(obstacle_xml(i, o) for i, o in enumerate(obstacles)),
+            visual_meshes=False,
+        )
     )
 
 
-def build_model(layout: Layout, render_size: tuple[int, int] = (480, 640)) -> mujoco.MjModel:
-    """Compiled model of the layout; the offscreen buffer is sized for `render_size` (height, width)."""
-    model = mujoco.MjModel.from_xml_string(layout_xml(layout))
+def build_model(
+    layout: Layout, render_size: tuple[int, int] = (480, 640), visual_meshes: bool = False
+) -> mujoco.MjModel:
+    """Compiled model of the layout; the offscreen buffer is sized for `render_size` (height, width).
+
+    `visual_meshes=True` for a model that is rendered: Franka's detailed meshes instead of the
+    collision hulls in the visual group (physics and collisions are the same). They cost compile
+    time: 0.4-0.9 s against about 20 ms without (shared 2-core machine, under load).
+    """
+    model = mujoco.MjModel.from_xml_string(layout_xml(layout, visual_meshes))
     model.vis.global_.offheight = max(model.vis.global_.offheight, render_size[0])
     model.vis.global_.offwidth = max(model.vis.global_.offwidth, render_size[1])
     # MSAA off: it multiplies the cost of an offscreen frame and videos do not need it.

@@ -5,7 +5,7 @@ One step = one absolute 9-D TCP target (position + 6-D rotation, world frame). I
 them over the 0.1 s control period (50 physics steps of 2 ms), so the TCP moves as a real arm's
 would, tracking error included. Contacts are checked after every physics step.
 
-Outcomes (info["outcome"], also the metrics file):
+Outcomes (info["outcome"], also the per-episode record of `metrics.RecordEpisodeMetrics`):
 - "success": the TCP is within `goal_position_tolerance` (default 0.03 m) of the goal position and
   within `goal_orientation_tolerance` (default 20 deg, geodesic angle) of the goal orientation,
   with no collision so far. The episode terminates.
@@ -26,15 +26,19 @@ metres and `point_cloud_mask` (P,), 1 = real point, 0 = padding (zero rows after
   added to the episode's cloud, one point per `voxel_size` voxel; above P points a random subset.
 The target object is the goal, not an obstacle: it has no contacts and is in neither cloud.
 
-Targets IK cannot reach (outside the workspace, or farther than the joint velocity limits allow in
-one control period) are tracked best-effort, never refused: info["ik_unreachable"] flags the step
-when the commanded joints leave the TCP more than `IK_UNREACHABLE_POSITION` (1 cm) or
-`IK_UNREACHABLE_ROTATION` (0.1 rad) from the target, and the metrics file counts such steps.
+Targets IK cannot reach (outside the workspace) are tracked best-effort, never refused:
+info["ik_unreachable"] flags the step when the IK solution leaves the TCP more than
+`IK_UNREACHABLE_POSITION` (1 cm) or `IK_UNREACHABLE_ROTATION` (0.1 rad) from the target, and the
+episode's record counts such steps. Separately, info["torque_limited"] / ["velocity_limited"] /
+["acceleration_limited"] flag a step that Franka's joint limits slowed (panda_model.TORQUE_LIMIT,
+...): a servo force at its clamp, a joint held at its velocity limit, or servo targets the tracker
+shortened to respect the velocity or acceleration limit; the episode's record counts each.
+
+Per-episode records (and the metrics file) are bookkeeping, not simulation: `metrics.RecordEpisodeMetrics`
+wraps this env for them, and the `panda_clutter` env config applies it.
 """
 
 from __future__ import annotations
-
-from pathlib import Path
 
 import gymnasium as gym
 import mujoco
@@ -49,25 +53,53 @@ from lerobot_cape.constants import (
     POSE_DIM,
     TASK_DESCRIPTION,
 )
-from lerobot_cape.envs.cameras import SceneCamera, WristDepthCamera
+from lerobot_cape.envs import scenes
+from lerobot_cape.envs.cameras import WRIST_CAMERA, SceneCamera, SceneDepthCamera, WristDepthCamera
 from lerobot_cape.envs.contacts import ContactMonitor
 from lerobot_cape.envs.layouts import get_layout
-from lerobot_cape.envs.metrics import EpisodeMetrics, append_metrics
-from lerobot_cape.envs.mjcf import build_model
+from lerobot_cape.envs.mjcf import SCENE_CAMERA, TARGET_NAME, build_model
 from lerobot_cape.envs.point_cloud import VoxelCloud, fixed_size_cloud, sample_obstacle_surfaces
 from lerobot_cape.envs.scenes import N_EPISODES, REGIMES, SCENES, Layout, benchmark_episode
-from lerobot_cape.robot.ik import TcpTargetTracker
-from lerobot_cape.robot.panda_model import arm_qpos_indices
-from lerobot_cape.rotations import pose_from_position_matrix, rotation_angle_between
+from lerobot_cape.perception import DepthPointCloud, KeepOutBox, RobotBodyFilter, TablePlane
+from lerobot_cape.robot.ik import TcpTargetTracker, TrackedStep
+from lerobot_cape.robot.panda_model import (
+    TORQUE_LIMIT,
+    VELOCITY_LIMIT,
+    arm_dof_indices,
+    arm_qpos_indices,
+)
+from lerobot_cape.rotations import degenerate_rot6d, pose_from_position_matrix, rotation_angle_between
 
 CONTROL_PERIOD = 0.1  # s, one env step
+LIMITS = ("torque", "velocity", "acceleration")  # info["<limit>_limited"], records' "<limit>_limited_steps"
 IK_UNREACHABLE_POSITION = 0.01  # m
 IK_UNREACHABLE_ROTATION = 0.1  # rad
+# The depth-rendered robot hulls and table back-project to within 0.01 mm of the hulls / the plane (see
+# SceneDepthCamera), so 1 mm removes them and keeps every obstacle point farther than 1 mm from both.
+DEPTH_SEGMENTATION_MARGIN = 0.001  # m
 # Generous bounds on anything in the scene (the table spans x in [-0.2, 1.2], y in [-0.8, 0.8]).
 _POSITION_LOW, _POSITION_HIGH = np.array([-2.0, -2.0, -1.0]), np.array([2.0, 2.0, 2.0])
 # Where an action may point without being off the table; targets outside are still accepted.
 _ACTION_LOW = np.concatenate([[-0.2, -0.8, 0.0], -np.ones(6)]).astype(np.float32)
 _ACTION_HIGH = np.concatenate([[1.2, 0.8, 1.0], np.ones(6)]).astype(np.float32)
+
+
+def _is_positive_int(value) -> bool:
+    return not isinstance(value, bool) and isinstance(value, int | np.integer) and value >= 1
+
+
+def require_positive_int(name: str, value) -> None:
+    """An int >= 1 (a bool, a float such as 2.5 or a string is refused rather than truncated)."""
+    if not _is_positive_int(value):
+        raise ValueError(f"{name}: expected a positive int, got {value!r}")
+
+
+def require_positive_number(name: str, value) -> None:
+    """A finite real number > 0; NaN, inf, a bool or a string is refused (0 would make the cloud empty or
+    success impossible)."""
+    valid = isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool)
+    if not (valid and np.isfinite(value) and value > 0):
+        raise ValueError(f"{name}: expected a finite number > 0, got {value!r}")
 
 
 def _pose_space(low_position: np.ndarray, high_position: np.ndarray) -> spaces.Box:
@@ -85,11 +117,16 @@ class PandaClutterEnv(gym.Env):
             has seen so far in the episode).
         max_episode_steps: horizon in control steps (0.1 s each).
         point_cloud_size: P, rows of `point_cloud` / `point_cloud_mask`.
-        metrics_path: if set, one JSON line per finished episode is appended there (metrics.py).
         render_mode: None or "rgb_array" (`render()` -> (render_height, render_width, 3) uint8).
         goal_position_tolerance / goal_orientation_tolerance: success thresholds (m / rad).
         wrist_camera_size: (height, width) of the wrist depth image; wrist_max_depth: its range (m).
         voxel_size: the accumulated wrist cloud keeps one point per voxel of this size (m).
+        layout_split: "eval" or "validation" layouts; None: $CAPE_LAYOUT_SPLIT, else "eval".
+        wrist_segmentation: "robot_model" (default) renders everything a real camera sees and removes the
+            table plane, the target object's box and the robot's body with `lerobot_cape.perception`, as for
+            a real camera; "render" draws the obstacles alone (perfect segmentation, the earlier behaviour).
+        front_camera: the wrist regime also adds the fixed front camera's depth (`front_camera_size`, the
+            scene camera's view) every step, like the paper's real front + wrist setup; "robot_model" only.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1 / CONTROL_PERIOD))}
@@ -100,7 +137,6 @@ class PandaClutterEnv(gym.Env):
         regime: str = "full",
         max_episode_steps: int = 200,
         point_cloud_size: int = 2048,
-        metrics_path: str | Path | None = None,
         render_mode: str | None = None,
         render_height: int = 480,
         render_width: int = 640,
@@ -109,23 +145,34 @@ class PandaClutterEnv(gym.Env):
         wrist_camera_size: tuple[int, int] = (96, 96),
         wrist_max_depth: float = 1.5,
         voxel_size: float = 0.01,
+        layout_split: str | None = None,
+        wrist_segmentation: str = "robot_model",
+        front_camera: bool = False,
+        front_camera_size: tuple[int, int] = (240, 320),
     ):
         if scene not in SCENES:
             raise ValueError(f"scene: expected one of {list(SCENES)}, got {scene!r}")
         if regime not in REGIMES:
             raise ValueError(f"regime: expected one of {list(REGIMES)}, got {regime!r}")
         if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode: expected None or 'rgb_array', got {render_mode!r}")
-        if int(max_episode_steps) < 1:
-            raise ValueError(f"max_episode_steps: expected a positive int, got {max_episode_steps}")
-        if int(point_cloud_size) < 1:
-            raise ValueError(f"point_cloud_size: expected a positive int, got {point_cloud_size}")
+            raise gym.error.UnsupportedMode(f"render_mode: expected None or 'rgb_array', got {render_mode!r}")
+        for name, value in (("max_episode_steps", max_episode_steps), ("point_cloud_size", point_cloud_size),
+                            ("render_height", render_height), ("render_width", render_width)):
+            require_positive_int(name, value)
+        for name, size in (("wrist_camera_size", wrist_camera_size), ("front_camera_size", front_camera_size)):
+            sides = tuple(size) if isinstance(size, tuple | list) else ()
+            if len(sides) != 2 or not all(_is_positive_int(side) for side in sides):
+                raise ValueError(f"{name}: expected (height, width), two positive ints, got {size!r}")
+        for name, value in (("wrist_max_depth", wrist_max_depth), ("voxel_size", voxel_size),
+                            ("goal_position_tolerance", goal_position_tolerance),
+                            ("goal_orientation_tolerance", goal_orientation_tolerance)):
+            require_positive_number(name, value)
         self.scene, self.regime = scene, regime
+        self.layout_split = scenes.layout_split(layout_split)
         self.task = f"{scene}_{regime}"
         self.task_description = TASK_DESCRIPTION
         self._max_episode_steps = int(max_episode_steps)
         self.point_cloud_size = int(point_cloud_size)
-        self.metrics_path = Path(metrics_path) if metrics_path else None
         self.render_mode = render_mode
         self.render_size = (int(render_height), int(render_width))
         self.goal_position_tolerance = float(goal_position_tolerance)
@@ -133,6 +180,15 @@ class PandaClutterEnv(gym.Env):
         self.wrist_camera_size = tuple(int(v) for v in wrist_camera_size)
         self.wrist_max_depth = float(wrist_max_depth)
         self.voxel_size = float(voxel_size)
+        if wrist_segmentation not in ("robot_model", "render"):
+            raise ValueError(f"wrist_segmentation: expected 'robot_model' or 'render', got {wrist_segmentation!r}")
+        if front_camera and (regime != "wrist" or wrist_segmentation != "robot_model"):
+            raise ValueError(
+                f"front_camera: expected the wrist regime with wrist_segmentation='robot_model', got regime "
+                f"{regime!r}, wrist_segmentation {wrist_segmentation!r}"
+            )
+        self.wrist_segmentation, self.front_camera = wrist_segmentation, bool(front_camera)
+        self.front_camera_size = tuple(int(v) for v in front_camera_size)
 
         p = self.point_cloud_size
         self.observation_space = spaces.Dict(
@@ -154,6 +210,7 @@ class PandaClutterEnv(gym.Env):
         self.model: mujoco.MjModel | None = None
         self.data: mujoco.MjData | None = None
         self._wrist_camera: WristDepthCamera | None = None
+        self._depth_cameras: dict[str, SceneDepthCamera] = {}
         self._scene_camera: SceneCamera | None = None
         self._episode: dict | None = None
 
@@ -163,9 +220,12 @@ class PandaClutterEnv(gym.Env):
         """Builds the layout's model (a few ms) and the cameras that belong to it."""
         self._close_cameras()
         self.layout = layout
-        self.model = build_model(layout, self.render_size)
+        # The offscreen buffer holds the largest frame rendered: videos' or the front depth camera's.
+        buffer = tuple(max(pair) for pair in zip(self.render_size, self.front_camera_size, strict=True))
+        self.model = build_model(layout, buffer, visual_meshes=self.render_mode is not None)
         self.data = mujoco.MjData(self.model)
         self._qpos_indices = arm_qpos_indices(self.model)
+        self._dof_indices = arm_dof_indices(self.model)
         self._tcp_site = self.model.site("tcp").id
         self._contacts = ContactMonitor(self.model)
         self._substeps = int(round(CONTROL_PERIOD / self.model.opt.timestep))
@@ -175,28 +235,74 @@ class PandaClutterEnv(gym.Env):
             self.data.site_xpos[self._tcp_site], self.data.site_xmat[self._tcp_site].reshape(3, 3)
         )
 
-    def _physics(self, joint_target: np.ndarray) -> tuple[float, bool]:
-        """One control period: (deepest robot-obstacle contact distance, +inf if none; whether the
-        hand was in contact) over every physics step of it."""
-        self.data.ctrl[:] = joint_target
-        deepest, hand = np.inf, False
-        for _ in range(self._substeps):
+    def _physics(self, tracked: TrackedStep) -> tuple[float, bool, bool, bool]:
+        """One control period along the tracker's joint trajectory: (deepest robot-obstacle contact
+        distance, +inf if none; whether the hand was in contact; whether a servo hit its torque limit;
+        whether a joint's velocity had to be held at its limit) over every physics step of it."""
+        deepest, hand, torque_hit, velocity_hit = np.inf, False, False, False
+        for control in tracked.controls:
+            self.data.ctrl[:] = control
             mujoco.mj_step(self.model, self.data)
+            torque_hit |= bool(np.any(np.abs(self.data.actuator_force) >= TORQUE_LIMIT - 1e-9))
+            # MuJoCo has no joint velocity limit: the joint speed is held at Franka's, as the real
+            # controller's limits would, when a contact or the servo would push it beyond.
+            velocity = self.data.qvel[self._dof_indices]
+            if np.any(np.abs(velocity) > VELOCITY_LIMIT):
+                self.data.qvel[self._dof_indices] = np.clip(velocity, -VELOCITY_LIMIT, VELOCITY_LIMIT)
+                velocity_hit = True
             # mj_step's contacts belong to the state it started from; the final state is checked below.
             distance, hand_hit = self._contacts.robot_obstacle_contact(self.data)
             deepest, hand = min(deepest, distance), hand or hand_hit
         mujoco.mj_forward(self.model, self.data)
         distance, hand_hit = self._contacts.robot_obstacle_contact(self.data)
-        return min(deepest, distance), hand or hand_hit
+        return min(deepest, distance), hand or hand_hit, torque_hit, velocity_hit
 
     # --- observation ------------------------------------------------------------------------
 
-    def _wrist_view(self) -> None:
-        if self._wrist_camera is None:
-            self._wrist_camera = WristDepthCamera(
-                self.model, *self.wrist_camera_size, max_depth=self.wrist_max_depth
+    def _wrist_cloud(self) -> VoxelCloud | DepthPointCloud:
+        """An empty cloud for the wrist regime's episode, fed by `_wrist_view`."""
+        if self.wrist_segmentation == "render":
+            return VoxelCloud(self.voxel_size)
+        if self._depth_cameras:
+            self._depth_cloud.reset()
+            return self._depth_cloud
+        self._depth_cameras[WRIST_CAMERA] = SceneDepthCamera(
+            self.model, WRIST_CAMERA, *self.wrist_camera_size, max_depth=self.wrist_max_depth
+        )
+        if self.front_camera:
+            # The scene camera is about 2.3 m from the table's far corner.
+            self._depth_cameras[SCENE_CAMERA] = SceneDepthCamera(
+                self.model, SCENE_CAMERA, *self.front_camera_size, max_depth=2.5
             )
-        self._seen.add(self._wrist_camera.world_points(self.data))
+        target = self.model.geom(TARGET_NAME).id
+        joints = [f"robot_joint{i + 1}" for i in range(len(self._qpos_indices))]
+        # Built once per layout (the robot filter's convex hulls): the cameras are closed with the layout.
+        self._depth_cloud = DepthPointCloud(
+            [camera.spec for camera in self._depth_cameras.values()],
+            voxel_size=self.voxel_size,
+            table_plane=TablePlane(margin=DEPTH_SEGMENTATION_MARGIN),
+            keep_out=(
+                KeepOutBox(
+                    tuple(self.model.geom_pos[target]),
+                    tuple(self.model.geom_size[target]),
+                    margin=DEPTH_SEGMENTATION_MARGIN,
+                ),
+            ),
+            robot=RobotBodyFilter(self.model, joints, margin=DEPTH_SEGMENTATION_MARGIN),
+        )
+        return self._depth_cloud
+
+    def _wrist_view(self) -> None:
+        if self.wrist_segmentation == "render":
+            if self._wrist_camera is None:
+                self._wrist_camera = WristDepthCamera(
+                    self.model, *self.wrist_camera_size, max_depth=self.wrist_max_depth
+                )
+            self._seen.add(self._wrist_camera.world_points(self.data))
+            return
+        joints = self.data.qpos[self._qpos_indices]
+        for name, camera in self._depth_cameras.items():
+            self._seen.add_frame(name, camera.render(self.data), joints, camera.pose(self.data))
 
     def _observation(self) -> dict[str, np.ndarray]:
         points = self._full_cloud if self.regime == "full" else self._seen.points
@@ -208,8 +314,9 @@ class PandaClutterEnv(gym.Env):
             ENV_POINT_CLOUD_MASK: mask,
         }
 
-    def _info(self, ik_unreachable: bool = False) -> dict:
+    def _info(self, ik_unreachable: bool = False, limited: dict[str, bool] | None = None) -> dict:
         episode = self._episode
+        limited = limited or {}
         return {
             "is_success": episode["outcome"] == "success",
             "collision": episode["collision"],
@@ -217,6 +324,7 @@ class PandaClutterEnv(gym.Env):
             "outcome": episode["outcome"],
             "min_clearance": episode["min_clearance"],
             "ik_unreachable": bool(ik_unreachable),
+            **{f"{limit}_limited": bool(limited.get(limit, False)) for limit in LIMITS},
             "layout": self.layout.index,
             "initial_pose": episode["initial_pose"],
         }
@@ -229,10 +337,9 @@ class PandaClutterEnv(gym.Env):
         Without a seed, the episode is drawn from `np_random`.
         """
         super().reset(seed=seed)
-        self._record_unfinished_episode()
         episode = int(seed) % N_EPISODES if seed is not None else int(self.np_random.integers(N_EPISODES))
         layout_index, pose_index = benchmark_episode(episode)
-        layout = get_layout(self.scene, layout_index)
+        layout = get_layout(self.scene, layout_index, self.layout_split)
         if layout is not self.layout:
             self._load_layout(layout)
         initial = layout.initial_poses[pose_index]
@@ -240,44 +347,44 @@ class PandaClutterEnv(gym.Env):
         self.data.qpos[self._qpos_indices] = initial.qpos
         self.data.ctrl[:] = initial.qpos
         mujoco.mj_forward(self.model, self.data)
+        self._tracker.reset(initial.qpos)
 
         self._full_cloud = (
             sample_obstacle_surfaces(layout.obstacles, self.point_cloud_size, self.np_random)
             if self.regime == "full"
             else None
         )
-        self._seen = VoxelCloud(self.voxel_size)
+        self._seen = self._wrist_cloud() if self.regime == "wrist" else VoxelCloud(self.voxel_size)
         if self.regime == "wrist":
             self._wrist_view()
         self._episode = {
-            "seed": None if seed is None else int(seed),
             "initial_pose": pose_index,
             "steps": 0,
             "outcome": "running",
             "collision": False,
             "hand_collision": False,
             "min_clearance": self._contacts.clearance(self.data),
-            "path_length": 0.0,
-            "ik_unreachable_steps": 0,
-            "recorded": False,
         }
         return self._observation(), self._info()
 
     def step(self, action):
         if self._episode is None:
-            raise RuntimeError("step() called before reset()")
+            raise gym.error.ResetNeeded("step: expected a reset() first, got step() before any reset()")
         target = self._check_action(action)
         episode = self._episode
         q_current = self.data.qpos[self._qpos_indices].copy()
-        ik = self._tracker.track(q_current, target)
+        tracked = self._tracker.track(q_current, target, self.data.qvel[self._dof_indices])
+        ik = tracked.ik
         unreachable = ik.position_error > IK_UNREACHABLE_POSITION or ik.rotation_error > IK_UNREACHABLE_ROTATION
-        position_before = self.data.site_xpos[self._tcp_site].copy()
 
-        contact_distance, hand = self._physics(ik.q)
+        contact_distance, hand, torque_hit, velocity_hit = self._physics(tracked)
+        limited = {
+            "torque": torque_hit,
+            "velocity": tracked.velocity_limited or velocity_hit,
+            "acceleration": tracked.acceleration_limited,
+        }
 
         episode["steps"] += 1
-        episode["ik_unreachable_steps"] += int(unreachable)
-        episode["path_length"] += float(np.linalg.norm(self.data.site_xpos[self._tcp_site] - position_before))
         episode["collision"] = episode["collision"] or contact_distance < np.inf
         episode["hand_collision"] = episode["hand_collision"] or hand
         # A contact between control steps counts even when the arm is clear again at the step's end.
@@ -296,22 +403,21 @@ class PandaClutterEnv(gym.Env):
         truncated = not terminated and episode["steps"] >= self._max_episode_steps
         if truncated:
             episode["outcome"] = "not_completed"
-        observation, info = self._observation(), self._info(unreachable)
-        if terminated or truncated:
-            self._record_episode()
+        observation, info = self._observation(), self._info(unreachable, limited)
         return observation, reward, terminated, truncated, info
 
     def render(self):
         if self.render_mode != "rgb_array":
-            raise ValueError(f"render_mode: render() needs 'rgb_array', the env was made with {self.render_mode!r}")
+            raise gym.error.UnsupportedMode(
+                f"render_mode: expected 'rgb_array' for render(), got {self.render_mode!r} (the env's)"
+            )
         if self.data is None:
-            raise RuntimeError("render() called before reset()")
+            raise gym.error.ResetNeeded("render: expected a reset() first, got render() before any reset()")
         if self._scene_camera is None:
             self._scene_camera = SceneCamera(self.model, *self.render_size)
         return self._scene_camera.render(self.data)
 
     def close(self):
-        self._record_unfinished_episode()
         self._close_cameras()
 
     # --- helpers ----------------------------------------------------------------------------
@@ -324,9 +430,7 @@ class PandaClutterEnv(gym.Env):
             )
         if not np.all(np.isfinite(target)):
             raise ValueError(f"action: expected finite values, got {target.tolist()}")
-        first, second = target[3:6], target[6:9]
-        norms = np.linalg.norm(first) * np.linalg.norm(second)
-        if norms < 1e-12 or np.linalg.norm(np.cross(first, second)) < 1e-6 * norms:
+        if degenerate_rot6d(target[3:]):
             raise ValueError(
                 f"action: the 6-D rotation needs two non-zero, non-parallel columns, got {target[3:].tolist()}"
             )
@@ -339,38 +443,9 @@ class PandaClutterEnv(gym.Env):
         rotation_error = float(rotation_angle_between(pose[3:], goal[3:]))
         return position_error <= self.goal_position_tolerance and rotation_error <= self.goal_orientation_tolerance
 
-    def _record_episode(self) -> None:
-        episode = self._episode
-        if episode["recorded"]:
-            return
-        episode["recorded"] = True
-        if self.metrics_path is None:
-            return
-        append_metrics(
-            self.metrics_path,
-            EpisodeMetrics(
-                scene=self.scene,
-                regime=self.regime,
-                layout=self.layout.index,
-                initial_pose=episode["initial_pose"],
-                seed=episode["seed"],
-                outcome=episode["outcome"],
-                steps=episode["steps"],
-                path_length=episode["path_length"],
-                min_clearance=episode["min_clearance"],
-                hand_collision=episode["hand_collision"],
-                ik_unreachable_steps=episode["ik_unreachable_steps"],
-            ),
-        )
-
-    def _record_unfinished_episode(self) -> None:
-        """An episode cut short from outside (a TimeLimit wrapper, a reset mid-episode) still counts."""
-        if self._episode is not None and not self._episode["recorded"] and self._episode["steps"] > 0:
-            self._episode["outcome"] = "not_completed"
-            self._record_episode()
-
     def _close_cameras(self) -> None:
-        for camera in (self._wrist_camera, self._scene_camera):
+        for camera in (self._wrist_camera, self._scene_camera, *self._depth_cameras.values()):
             if camera is not None:
                 camera.close()
         self._wrist_camera = self._scene_camera = None
+        self._depth_cameras = {}

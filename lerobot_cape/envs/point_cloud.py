@@ -1,4 +1,4 @@
-"""Obstacle point clouds: surface sampling (full regime), depth back-projection (wrist regime), fixed size.
+"""Obstacle point clouds: surface sampling (full regime); the wrist regime's depth clouds are `lerobot_cape.perception`'s.
 
 Surface sampling is analytic for the two primitive shapes (no mesh library needed). Every cloud the
 environment returns has exactly P rows: real points first with mask 1, then padding
@@ -11,6 +11,11 @@ from __future__ import annotations
 import numpy as np
 
 from lerobot_cape.envs.scenes import BOX, Obstacle
+
+# The wrist regime builds its cloud with the same code a real camera's frames go through.
+from lerobot_cape.perception.voxels import VoxelCloud, fixed_size_cloud
+
+__all__ = ["VoxelCloud", "exposed_area", "fixed_size_cloud", "sample_obstacle_surfaces"]
 
 # Faces of a box in its local frame: (normal axis, sign). The bottom face (-z) rests on the table,
 # cannot be seen or touched, and is left out.
@@ -66,68 +71,3 @@ def sample_obstacle_surfaces(obstacles: tuple[Obstacle, ...], n_points: int, rng
         local = sampler(size, int(count), rng)
         clouds.append(local @ obstacle.rotation().T + np.asarray(obstacle.position))
     return np.concatenate(clouds, axis=0)
-
-
-def fixed_size_cloud(points: np.ndarray, n_points: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Pads with zero rows (mask 0) or randomly subsamples to exactly `n_points` rows.
-
-    Returns float32 `(cloud (n_points, 3), mask (n_points,))`.
-    """
-    points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
-    if len(points) > n_points:
-        points = points[np.sort(rng.choice(len(points), size=n_points, replace=False))]
-    cloud = np.zeros((n_points, 3), dtype=np.float32)
-    mask = np.zeros(n_points, dtype=np.float32)
-    cloud[: len(points)] = points
-    mask[: len(points)] = 1.0
-    return cloud, mask
-
-
-def _voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """One int64 per voxel (21 bits per axis, so any point within 10 km at 1 cm voxels packs)."""
-    cells = np.floor(points / voxel_size).astype(np.int64) + (1 << 20)
-    return (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
-
-
-class VoxelCloud:
-    """A point cloud accumulated over views, one point per voxel, so it stops growing once seen.
-
-    Written here rather than taken from open3d: a few lines of NumPy against a heavy dependency.
-    """
-
-    def __init__(self, voxel_size: float):
-        self.voxel_size = voxel_size
-        self.points = np.zeros((0, 3))
-        self._keys = np.zeros(0, dtype=np.int64)  # sorted
-
-    def add(self, points: np.ndarray) -> None:
-        if len(points) == 0:
-            return
-        keys = _voxel_keys(points, self.voxel_size)
-        keys, first = np.unique(keys, return_index=True)
-        new = ~np.isin(keys, self._keys, assume_unique=True)
-        if not new.any():
-            return
-        order = np.sort(first[new])
-        self.points = np.concatenate([self.points, points[order]], axis=0)
-        self._keys = np.union1d(self._keys, keys[new])
-
-
-def depth_to_camera_points(depth: np.ndarray, fovy_deg: float) -> np.ndarray:
-    """(H, W) z-depth -> (H, W, 3) points in MuJoCo's camera frame (x right, y up, looking along -z)."""
-    height, width = depth.shape
-    focal = 0.5 * height / np.tan(np.deg2rad(fovy_deg) / 2)
-    u = (np.arange(width) + 0.5 - width / 2) / focal
-    v = (np.arange(height) + 0.5 - height / 2) / focal
-    x = u[None, :] * depth
-    y = -v[:, None] * depth
-    return np.stack([x, y, -depth], axis=-1)
-
-
-def depth_to_world_points(
-    depth: np.ndarray, fovy_deg: float, cam_pos: np.ndarray, cam_mat: np.ndarray, max_depth: float
-) -> np.ndarray:
-    """World points of the pixels closer than `max_depth` (farther ones hit nothing the camera can see)."""
-    valid = (depth > 0) & (depth < max_depth)
-    local = depth_to_camera_points(depth, fovy_deg)[valid]
-    return local @ np.asarray(cam_mat).reshape(3, 3).T + np.asarray(cam_pos)

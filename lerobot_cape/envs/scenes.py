@@ -1,8 +1,8 @@
-"""The benchmark's scenes as data: what obstacles a scene has, where they stand, and which episode a seed picks.
+"""The benchmark's scenes as data: what obstacles a scene has, where they stand, which episode a seed picks.
 
 Nothing here touches MuJoCo. A `Layout` (obstacles, target object, goal and the five initial robot
-poses) is plain data that prints, compares and round-trips through JSON; `layouts.py` samples and
-validates layouts with the robot model, `panda_clutter_env.py` simulates them.
+poses) is plain data that prints, compares and round-trips through JSON; `layouts.py` loads the
+shipped layouts and generates them with the robot model, `panda_clutter_env.py` simulates them.
 
 Obstacle sizes (metres; boxes give half-extents, cylinders radius and half-height, as MuJoCo does):
 
@@ -10,12 +10,15 @@ Obstacle sizes (metres; boxes give half-extents, cylinders radius and half-heigh
     small    0.015 - 0.035                   0.04 - 0.16       box, cylinder
     medium   0.05 - 0.07                     0.12 - 0.24       box, cylinder
     large    0.08 - 0.11                     0.16 - 0.26       box, cylinder
-    concept  0.04 along the path, 0.12 across 0.26             box (one wall across the straight path)
+    pyramid  0.03 (apex), 0.025 (others)     0.26              cylinder (Env1, six in rows of 1, 2, 3)
+    wall     0.04 along the path, 0.12 across 0.26             box (one wall across the straight path)
 
 Small obstacles stand anywhere over the task region; medium and large ones across the middle of a
 straight start-goal path (layouts.py).
-Env1 "concept": one wall standing squarely on the straight start-goal segment of every initial pose;
-Env2 "easy": 25 small; Env3 "medium": 15 small + 2 medium; Env4 "hard": 25 small + 2 large (paper, Fig. 2).
+Env1 "concept": D3IL's Avoiding pyramid (below) between the starts and the goal; Env2 "easy": 25 small;
+Env3 "medium": 15 small + 2 medium; Env4 "hard": 25 small + 2 large (paper, Fig. 2). "wall", outside the
+paper's table: one wall standing squarely on the straight start-goal segment of every initial pose
+(Env1 before the pyramid, drawn from the same seeds).
 """
 
 from __future__ import annotations
@@ -37,14 +40,20 @@ N_INITIAL_POSES = 5
 N_EPISODES = N_LAYOUTS * N_INITIAL_POSES
 
 
-def layout_split() -> str:
-    """The layout split environments draw from: $CAPE_LAYOUT_SPLIT, "eval" (the benchmark) by default."""
+def layout_split(split: str | None = None) -> str:
+    """The layout split to draw from: `split` when given (the env config's `layout_split`), else
+    $CAPE_LAYOUT_SPLIT, else "eval" (the benchmark). An explicit split wins over the variable."""
+    if split is not None:
+        if split not in LAYOUT_SPLITS:
+            raise ValueError(f"layout_split: expected one of {sorted(LAYOUT_SPLITS)}, got {split!r}")
+        return split
     split = os.environ.get("CAPE_LAYOUT_SPLIT", "eval")
     if split not in LAYOUT_SPLITS:
         raise ValueError(f"CAPE_LAYOUT_SPLIT: expected one of {sorted(LAYOUT_SPLITS)}, got {split!r}")
     return split
 
-SCENE_NAMES = ("concept", "easy", "medium", "hard")
+
+SCENE_NAMES = ("concept", "easy", "medium", "hard", "wall")
 REGIMES = ("full", "wrist")
 
 BOX = "box"
@@ -64,29 +73,57 @@ SMALL = SizeClass("small", (0.015, 0.035), (0.04, 0.16))
 MEDIUM = SizeClass("medium", (0.05, 0.07), (0.12, 0.24))
 LARGE = SizeClass("large", (0.08, 0.11), (0.16, 0.26))
 
-# The concept wall: thin along the straight path, wide across it, low enough to pass over at the
+# The wall scene: thin along the straight path, wide across it, low enough to pass over at the
 # 0.3 m TCP height limit but tall enough that a straight obstacle-free path hits it.
-CONCEPT_WALL_HALF_SIZE = (0.04, 0.12, 0.13)
+WALL_HALF_SIZE = (0.04, 0.12, 0.13)
+
+# Env1, D3IL's Avoiding task (Jia et al., ICLR 2024; gym_avoiding/envs/avoiding.py): rows of 1, 2 and 3
+# cylinders from the start side to the goal, rows 0.18 m apart, each row's obstacles offset by
+# 0.075 m and 2 x 0.075 m to either side of the axis, radius 0.03 m (row 1) and 0.025 m, sized for a
+# thin rod whose tip is the only thing that must pass. Scaled for the Panda hand, frozen before any
+# policy ran on it:
+# - across the axis x 2.2 (offset 0.165 m): neighbours in a row stand 0.33 - 0.05 = 0.28 m apart
+#   surface to surface = 2 (r + epsilon) of the policy's guarded TCP sphere (0.08 + 0.06 m), so a
+#   guided plan has zero cost on the gap's midline and the 0.2 m wide hand keeps 0.04 m each side at
+#   any yaw (twice the solvability check's 0.02 m margin);
+# - along the axis x 1 (D3IL's 0.18 m): with the start 0.17 m before row 1 (0.14 m guarded sphere plus
+#   the apex radius) and the goal 0.18 m behind row 3 (beyond GOAL_KEEP_OUT 0.15 m), the pyramid
+#   needs 0.17 + 2 x 0.18 + 0.18 = 0.71 m of straight start-goal distance, and the task region
+#   (0.4 x 0.8 m) has at most 0.89 m: the 2.2 scale along the axis too (1.14 m) cannot fit. So
+#   the diagonal gaps between rows are 0.244 m centre to centre, 0.19 m free: routes that weave
+#   between rows pass with the sphere's 0.16 m but not with its guarded 0.28 m;
+# - radii as D3IL's (the gaps, not the pillars' thickness, make the routes); height 0.26 m as the
+#   wall's, so passing over at the 0.3 m TCP limit leaves 0.04 m, inside the guarded sphere.
+PYRAMID_ROW_SPACING = 0.18  # m, along the start-goal axis
+PYRAMID_LATERAL_OFFSET = 0.165  # m, D3IL's 0.075 x 2.2
+PYRAMID_APEX_RADIUS = 0.03
+PYRAMID_RADIUS = 0.025
+PYRAMID_HALF_HEIGHT = 0.13
+PYRAMID_START_DISTANCE = 0.17  # m, at least, from a start TCP to row 1 along the axis
+PYRAMID_GOAL_DISTANCE = 0.18  # m, from the goal TCP back to row 3 along the axis
+# Straight start-goal distance (horizontal) the pyramid needs: 0.71 m.
+PYRAMID_MIN_LENGTH = PYRAMID_START_DISTANCE + 2 * PYRAMID_ROW_SPACING + PYRAMID_GOAL_DISTANCE
+
+CLUTTER, PYRAMID, WALL = "clutter", "pyramid", "wall"
 
 
 @dataclass(frozen=True)
 class SceneSpec:
-    """How many obstacles of each class a scene has."""
+    """A scene: how its obstacles are made, and the seeds its layouts are drawn from."""
 
     name: str
-    index: int  # Env<index> in the paper
+    seed_group: int  # layout i is drawn from seed <split base> + 1000 * seed_group + i
+    kind: str = CLUTTER  # CLUTTER (counts below), PYRAMID or WALL
     counts: tuple[tuple[SizeClass, int], ...] = ()
-
-    @property
-    def is_concept(self) -> bool:
-        return self.name == "concept"
 
 
 SCENES: dict[str, SceneSpec] = {
-    "concept": SceneSpec("concept", 1),
-    "easy": SceneSpec("easy", 2, ((SMALL, 25),)),
-    "medium": SceneSpec("medium", 3, ((MEDIUM, 2), (SMALL, 15))),
-    "hard": SceneSpec("hard", 4, ((LARGE, 2), (SMALL, 25))),
+    # Env1-4 in the paper. The wall keeps seed group 1, Env1's before the pyramid replaced it.
+    "concept": SceneSpec("concept", 5, PYRAMID),
+    "easy": SceneSpec("easy", 2, counts=((SMALL, 25),)),
+    "medium": SceneSpec("medium", 3, counts=((MEDIUM, 2), (SMALL, 15))),
+    "hard": SceneSpec("hard", 4, counts=((LARGE, 2), (SMALL, 25))),
+    "wall": SceneSpec("wall", 1, WALL),
 }
 
 
@@ -179,7 +216,9 @@ class Layout:
             target_position=tuple(data["target_position"]),
             goal_pose=tuple(data["goal_pose"]),
             goal_qpos=tuple(data["goal_qpos"]),
-            initial_poses=tuple(InitialPose(tuple(p["qpos"]), tuple(p["tcp_pose"])) for p in data["initial_poses"]),
+            initial_poses=tuple(
+                InitialPose(tuple(p["qpos"]), tuple(p["tcp_pose"])) for p in data["initial_poses"]
+            ),
         )
 
     def describe(self) -> str:

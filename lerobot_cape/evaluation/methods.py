@@ -1,20 +1,63 @@
 """The methods and the table cells of the paper's simulated comparison (Table I).
 
 Every method is the same `cape` checkpoint with a different `planner` (and, for ablations, other
-inference-time settings): the comparison isolates the sampling procedure, as in the paper.
+inference-time settings): the comparison isolates the sampling procedure, as in the paper. The two
+OMPL rows are classical anchors beside them (`classical.py`), run through the same env and episodes.
 """
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
-# Table I's rows, in the paper's order (weakest first).
+# The paper's inference (its single end-effector sphere, one plan from noise, no prior-quality check),
+# spelled out so that a checkpoint carrying other settings still runs the paper's CAPE.
+PAPER_INFERENCE: dict = {"collision_geometry": "sphere", "safety_margin": 0.06, "plan_candidates": 1,
+                         "prior_check": False}
+# Beyond the paper (issue 9), for every planner where it applies: the spheres of the hand and link 7 in
+# the cost, best of 4 plans from noise, and the prior-quality check with its escalation ladder (the
+# ladder's own settings are CapeConfig's defaults). The spheres already enclose the hand, so the safety
+# margin only absorbs tracking error and the cloud's sampling (0.03 m instead of the paper's 0.06 m).
+# Chosen on validation layouts (20 episodes per cell, the default run's checkpoint): CAPE SR Env1 0.70,
+# Env4 1.00, Env3 1.00 against the paper's settings' 0.00 / 0.40 / 0.60 (the hand's spheres alone:
+# 0.35 / 0.90; the check and best-of-4 with the paper's sphere: 0.05 / 0.60).
+EXTENDED_INFERENCE: dict = {"collision_geometry": "hand_wrist", "safety_margin": 0.03, "plan_candidates": 4,
+                            "prior_check": True}
+# Under a wrist camera the cloud is partial, and the tight hand spheres let plans fly low over obstacles
+# seen late: on validation (Env3 wrist, 20 episodes) hand_wrist gave 0.55, the paper's sphere 0.85, a
+# front camera added to the same cloud 1.00. Adding the paper's sphere at the TCP with its 0.06 m margin
+# restores 0.85 there; in the full regime it would close the hand-sized gaps of Env1 (0.9 -> 0.6 on 10
+# validation episodes), so it applies to the limited regime only.
+LIMITED_REGIME_INFERENCE: dict = {"collision_geometry": "hand_wrist_sphere", "safety_margin": 0.06}
+
+# LeRobot's own Diffusion Policy (`lerobot-train --policy.type=diffusion`, its own checkpoint), run as policy
+# type `cape_dp_guidance`: with the collision guidance (the paper's DP+Guidance) and without it (plain DP).
+DIFFUSION_POLICY_PLANNERS: dict[str, bool] = {"lerobot_dp_guidance": True, "lerobot_dp": False}
+
+# Table I's rows, in the paper's order (weakest first). The `cape` planner `dp_guidance` (the CAPE network
+# re-planned from noise without the goal clamp) left the table: it tracked MPD+Refine within 0.02 SR in
+# every column of the full run, and it is not the paper's DP+Guidance.
 METHODS: dict[str, dict] = {
-    "DP+Guidance": {"planner": "dp_guidance"},
-    "MPD": {"planner": "mpd"},
-    "MPD+Refine": {"planner": "mpd_refine"},
-    "CAPE": {"planner": "cape"},
+    "DP": {"planner": "lerobot_dp"},
+    "DP+Guidance": {"planner": "lerobot_dp_guidance"},
+    "MPD": {"planner": "mpd", **EXTENDED_INFERENCE},
+    "MPD+Refine": {"planner": "mpd_refine", **EXTENDED_INFERENCE},
+    "CAPE (paper)": {"planner": "cape", **PAPER_INFERENCE},
+    "CAPE": {"planner": "cape", **EXTENDED_INFERENCE},
+    # Classical anchors (evaluation/classical.py): OMPL RRTConnect, no checkpoint; the first sees the
+    # layout's true obstacles (an upper bound), the second only the point cloud the policies receive.
+    "OMPL (true geometry)": {"planner": "ompl_true_geometry"},
+    "OMPL (observed cloud)": {"planner": "ompl_observed_cloud"},
 }
+
+
+def method_settings(method: str, task: str) -> dict:
+    """A row's settings on one env task: the extended rows use the limited regime's geometry on wrist tasks."""
+    settings = dict(METHODS[method])
+    extended = all(settings.get(k) == v for k, v in EXTENDED_INFERENCE.items())
+    if extended and task.endswith("_wrist"):
+        settings.update(LIMITED_REGIME_INFERENCE)
+    return settings
 
 
 @dataclass(frozen=True)
@@ -39,7 +82,7 @@ PAPER_TABLE: dict[str, dict] = {
     "DP+Guidance": {"cells": ["0.00/0.00/1.00", "0.11/0.00/0.89", "0.00/0.12/0.88", "0.00/0.19/0.81", "0.00/0.21/0.79"], "hz": None},
     "MPD": {"cells": ["0.38/0.60/0.02", "0.96/0.02/0.02", "0.66/0.33/0.01", "0.59/0.39/0.02", "0.36/0.64/0.00"], "hz": None},
     "MPD+Refine": {"cells": ["0.54/0.40/0.06", "0.97/0.01/0.02", "0.67/0.32/0.01", "0.63/0.34/0.03", "0.50/0.50/0.00"], "hz": 4.35},
-    "CAPE": {"cells": ["0.94/0.02/0.04", "0.98/0.02/0.00", "0.82/0.17/0.01", "0.75/0.21/0.04", "0.76/0.24/0.00"], "hz": 16.67},
+    "CAPE (paper)": {"cells": ["0.94/0.02/0.04", "0.98/0.02/0.00", "0.82/0.17/0.01", "0.75/0.21/0.04", "0.76/0.24/0.00"], "hz": 16.67},
 }
 
 
@@ -65,4 +108,5 @@ class Job:
     @property
     def name(self) -> str:
         settings = "_".join(f"{k}{v}" for k, v in sorted(self.settings.items()) if k != "planner")
-        return "-".join(p for p in (self.study, self.method.replace("+", "_"), self.task, settings, self.tag) if p)
+        method = re.sub(r"[^A-Za-z0-9]+", "_", self.method).strip("_")  # a file name: "OMPL (true geometry)"
+        return "-".join(p for p in (self.study, method, self.task, settings, self.tag) if p)

@@ -1,4 +1,7 @@
-"""Turns episode records into the paper's tables and figures: JSON, Markdown and PNG."""
+"""Turns episode records into the paper's tables and figures: JSON, Markdown and PNG.
+
+Outcomes, rates and path metrics are the env's (`envs.metrics`); this module only groups and formats them.
+"""
 
 from __future__ import annotations
 
@@ -8,9 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_cape.envs.metrics import outcome_rates
 from lerobot_cape.evaluation.methods import METHODS, PAPER_TABLE, TABLE_CELLS
 
-OUTCOMES = ("success", "collision", "not_completed")
+PLAN_TIMING = ("first_plan_ms", "replan_ms", "replan_median_ms", "plans_per_episode")
 
 
 def load_records(results_dir: Path, inference: dict | None = None) -> list[dict]:
@@ -27,21 +31,31 @@ def load_records(results_dir: Path, inference: dict | None = None) -> list[dict]
 def summarise(records: list[dict]) -> dict:
     """SR/CR/NCR, hand-only collision share and refinement frequency of a group of episodes."""
     n = len(records)
-    counts = {o: sum(r["outcome"] == o for r in records) for o in OUTCOMES}
     refinements = [t for r in records for t in r["refinement_s"]]
     first_plans = [t for r in records for t in r["first_plan_s"]]
     collisions = [r for r in records if r["outcome"] == "collision"]
+    successes = [r for r in records if r["outcome"] == "success"]
+
+    def success_mean(key: str) -> float | None:
+        # Over successful episodes only: a collision cuts the path short, which would read as a shorter path.
+        values = [r[key] for r in successes if r.get(key) is not None]
+        return float(np.mean(values)) if values else None
+
     return {
         "episodes": n,
         "seeds": sorted(r["seed"] for r in records),
-        "SR": counts["success"] / n,
-        "CR": counts["collision"] / n,
-        "NCR": counts["not_completed"] / n,
+        **outcome_rates(records),
         "hand_collision_share": (sum(r["hand_collision"] for r in collisions) / len(collisions)) if collisions else None,
         "refinement_hz": (1.0 / float(np.mean(refinements))) if refinements else None,
         "refinements": len(refinements),
         "first_plan_ms": 1000.0 * float(np.mean(first_plans)) if first_plans else None,
         "mean_steps": float(np.mean([r["steps"] for r in records])),
+        "path_length_m": success_mean("path_length"),
+        "turning_angle_rad": success_mean("turning_angle"),
+        "mean_squared_jerk": success_mean("mean_squared_jerk"),
+        "replan_ms": 1000.0 * float(np.mean(refinements)) if refinements else None,
+        "replan_median_ms": 1000.0 * float(np.median(refinements)) if refinements else None,
+        "plans_per_episode": (len(refinements) + len(first_plans)) / n,
     }
 
 
@@ -60,13 +74,19 @@ def _cell(summary: dict | None) -> str:
 
 def table_one(records: list[dict]) -> dict:
     """{method: {"cells": {task: summary}, "hz": refinement frequency over all its cells}}."""
-    groups = group(records, "table")
+    # By method and cell alone: a row's settings are METHODS' (the CAPE rows' include EXTENDED_INFERENCE), so
+    # grouping by the settings as the sweeps do would leave those rows out.
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for r in records:
+        if r["study"] == "table":
+            groups[(r["method"], r["task"])].append(r)
     table = {}
     for method in METHODS:
-        cells = {c.task: summarise(groups[(method, c.task, ())]) for c in TABLE_CELLS if groups.get((method, c.task, ()))}
-        all_records = [r for c in TABLE_CELLS for r in groups.get((method, c.task, ()), [])]
+        cells = {c.task: summarise(groups[(method, c.task)]) for c in TABLE_CELLS if groups.get((method, c.task))}
+        all_records = [r for c in TABLE_CELLS for r in groups.get((method, c.task), [])]
         if cells:
-            table[method] = {"cells": cells, "hz": summarise(all_records)["refinement_hz"]}
+            table[method] = {"cells": cells, "hz": summarise(all_records)["refinement_hz"],
+                             "timing": {k: summarise(all_records)[k] for k in PLAN_TIMING}}
     return table
 
 
@@ -76,7 +96,9 @@ def table_one_markdown(table: dict) -> str:
     for method, row in table.items():
         hz = "N/A" if row["hz"] is None or METHODS[method]["planner"] == "mpd" else f"{row['hz']:.2f}"
         lines.append(f"| {method} | " + " | ".join(_cell(row["cells"].get(c.task)) for c in TABLE_CELLS) + f" | {hz} |")
-    for method, row in table.items():
+    for method in table:
+        if method not in PAPER_TABLE:  # rows the paper has not (the classical anchors)
+            continue
         paper = PAPER_TABLE[method]
         hz = "N/A" if paper["hz"] is None else f"{paper['hz']:.2f}"
         lines.append(f"| {method} (paper) | " + " | ".join(paper["cells"]) + f" | {hz} |")
@@ -106,6 +128,41 @@ def collisions_markdown(table: dict) -> str:
     lines.append("")
     lines.append("Collisions per cell; \"hand\": the hand or fingers touched an obstacle (the part the "
                  "guidance's sphere covers), \"arm only\": only the links did.")
+    return "\n".join(lines)
+
+
+def _quality(summary: dict | None) -> str:
+    if summary is None or summary["path_length_m"] is None:
+        return "-"
+    return f"{summary['path_length_m']:.2f} / {summary['turning_angle_rad']:.1f} / {summary['mean_squared_jerk']:.0f}"
+
+
+def quality_markdown(table: dict) -> str:
+    """Executed TCP path length, summed turning angle and mean squared jerk (metrics.py), per cell."""
+    header = "| Policy | " + " | ".join(f"{c.title} ({c.regime})" for c in TABLE_CELLS) + " |"
+    lines = [header, "|" + "---|" * (len(TABLE_CELLS) + 1)]
+    for method, row in table.items():
+        lines.append(f"| {method} | " + " | ".join(_quality(row["cells"].get(c.task)) for c in TABLE_CELLS) + " |")
+    lines.append("")
+    lines.append("Path length (m) / summed turning angle (rad) / mean squared jerk (m^2/s^6) of the executed TCP "
+                 "path, means over each method's successful episodes (\"-\": none succeeded).")
+    return "\n".join(lines)
+
+
+def planning_time_markdown(table: dict) -> str:
+    """Wall time per plan: the first plan and every later one (a refinement or re-plan), over all cells."""
+    lines = ["| Policy | first plan (ms) | later plans, mean (ms) | later plans, median (ms) | plans per episode |",
+             "|---|---|---|---|---|"]
+
+    def ms(value: float | None) -> str:
+        return "-" if value is None else f"{value:.1f}"
+
+    for method, row in table.items():
+        t = row["timing"]
+        lines.append(f"| {method} | {ms(t['first_plan_ms'])} | {ms(t['replan_ms'])} | {ms(t['replan_median_ms'])} "
+                     f"| {t['plans_per_episode']:.1f} |")
+    lines.append("")
+    lines.append("Measured in these runs, on this machine, with the other evaluation jobs sharing its cores.")
     return "\n".join(lines)
 
 
@@ -152,12 +209,12 @@ def plot_sr_vs_lambda(records: list[dict], path: Path) -> bool:
     tasks = sorted({task for _, task, _ in groups})
     space = next(iter(groups.values()))[0].get("inference", {}).get("guidance_space", "normalized")
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
-    for ax, task in zip(axes[0], tasks):
+    for ax, task in zip(axes[0], tasks, strict=False):
         for method in ("CAPE", "MPD+Refine", "MPD"):
             points = sorted((dict(s)["guidance_scale"], summarise(rs)["SR"]) for (m, t, s), rs in groups.items()
                             if m == method and t == task)
             if points:
-                ax.plot(*zip(*points), marker="o", label=method)
+                ax.plot(*zip(*points, strict=False), marker="o", label=method)
         ax.set_xscale("log")
         ax.set_xlabel(f"guidance strength $\\lambda$ (guidance_space={space})")
         ax.set_ylabel("success rate")
@@ -223,7 +280,7 @@ def plot_trajectories_3d(records: list[dict], path: Path, task: str, seed: int) 
             top.add_patch(Polygon(outline, closed=True, facecolor=plt.cm.Greys(0.3 + 2 * height), alpha=0.8))
         plans = r["plans"]
         colours = plt.cm.viridis(np.linspace(0, 1, len(plans)))
-        for plan, colour in list(zip(plans, colours))[:: max(1, len(plans) // 12)]:
+        for plan, colour in list(zip(plans, colours, strict=False))[:: max(1, len(plans) // 12)]:
             plan = np.asarray(plan)
             ax3d.plot(*plan.T, color=colour, lw=0.9, alpha=0.9)
             top.plot(*plan[:, :2].T, color=colour, lw=0.9, alpha=0.9)
@@ -253,7 +310,9 @@ def write_report(results_dir: Path, run_info: dict) -> str:
                if r["study"] != "trajectories" or (figure and (r["task"], r["seed"]) == (figure["task"], figure["seed"]))]
     table = table_one(records)
     markdown = ["# CAPE reproduction: results", "", "## Table I", "", table_one_markdown(table),
-                "", "## Collisions: hand or arm", "", collisions_markdown(table)]
+                "", "## Collisions: hand or arm", "", collisions_markdown(table),
+                "", "## Trajectory quality", "", quality_markdown(table),
+                "", "## Planning time", "", planning_time_markdown(table)]
     sections = {
         "lambda": ("## SR vs guidance strength", sweep_markdown(records, "lambda", "lambda")),
         "m_delta": ("## m x delta (Env3 medium, wrist camera; SR/CR)", m_delta_markdown(records)),

@@ -1,7 +1,11 @@
 """The main job: RRT data -> `lerobot-train` -> the four methods on identical episodes -> Table I.
 
-    cape-reproduce                      # default size (configs/reproduce_default.json), CPU
-    cape-reproduce --config configs/reproduce_full.json   # the whole table and the ablations
+    cape-reproduce                      # default size (the bundled config reproduce_default), CPU
+    cape-reproduce --full               # the whole table and the ablations (reproduce_full)
+    cape-reproduce --config my_run.json # a config file of your own; a bundled one by name
+
+The bundled configs are package data in `lerobot_cape/evaluation/configs/`, so a plain
+`pip install` runs the same job as the source tree.
 
 Each stage skips itself when its output already exists, so an interrupted run resumes; nothing
 written is overwritten except the report. Episode seeds are benchmark episode indices (layout =
@@ -21,15 +25,36 @@ import shutil
 import subprocess
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
-from lerobot_cape.evaluation.methods import METHODS, TABLE_CELLS, Job
+from tqdm import tqdm
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+from lerobot_cape.evaluation.methods import (
+    DIFFUSION_POLICY_PLANNERS,
+    METHODS,
+    TABLE_CELLS,
+    Job,
+    method_settings,
+)
+
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"  # the bundled configs (package data)
 DATASET_REPO_ID = "local/cape_rrt"
+DP_DATASET_REPO_ID = "local/cape_rrt_dp"  # the same demonstrations, the goal as Diffusion Policy's env state
 FIGURE_AUTO = "auto"  # trajectory_figure.seed: chosen from Table I's outcomes by `choose_figure_episode`
 STAGE_TIMES = "stage_times.json"  # wall time of each stage, kept across resumed invocations
+
+
+def resolve_config(config: str | Path) -> Path:
+    """A config file: `config` itself when it is a file, else the bundled config of that name."""
+    path = Path(config)
+    if path.is_file():
+        return path
+    bundled = CONFIG_DIR / f"{path.name.removesuffix('.json')}.json"
+    if path.parent == Path(".") and bundled.is_file():
+        return bundled
+    names = ", ".join(sorted(p.stem for p in CONFIG_DIR.glob("*.json")))
+    raise SystemExit(f"--config: expected a JSON file or a bundled config ({names}), got {str(config)!r}")
 
 
 def spread_episodes(count: int) -> tuple[int, ...]:
@@ -55,9 +80,10 @@ def _study_jobs(config: dict) -> list[Job]:
     jobs = []
     table_episodes = spread_episodes(config["table"]["episodes"])
     tasks = config["table"].get("tasks", [c.task for c in TABLE_CELLS])
+    methods = config["table"].get("methods", list(METHODS))  # a validation run compares a few rows
     for cell in (c for c in TABLE_CELLS if c.task in tasks):
-        for method, overrides in METHODS.items():
-            jobs.append(Job(method, cell.task, table_episodes, dict(overrides), "table",
+        for method in methods:
+            jobs.append(Job(method, cell.task, table_episodes, method_settings(method, cell.task), "table",
                             videos=config["table"].get("videos", 0)))
     sweeps = config.get("ablations", {})
     if "lambda" in sweeps:
@@ -66,27 +92,27 @@ def _study_jobs(config: dict) -> list[Job]:
             for value in sweep["values"]:
                 for method in ("CAPE", "MPD+Refine", "MPD"):
                     jobs.append(Job(method, task, spread_episodes(sweep["episodes"]),
-                                    {**METHODS[method], "guidance_scale": value}, "lambda"))
+                                    {**method_settings(method, task), "guidance_scale": value}, "lambda"))
     if "m_delta" in sweeps:
         sweep = sweeps["m_delta"]
         for m in sweep["m"]:
             for delta in sweep["delta"]:
                 jobs.append(Job("CAPE", sweep["task"], spread_episodes(sweep["episodes"]),
-                                {**METHODS["CAPE"], "m": m, "delta": delta}, "m_delta"))
+                                {**method_settings("CAPE", sweep["task"]), "m": m, "delta": delta}, "m_delta"))
             jobs.append(Job("MPD+Refine", sweep["task"], spread_episodes(sweep["episodes"]),
-                            {**METHODS["MPD+Refine"], "m": m}, "m_delta"))
+                            {**method_settings("MPD+Refine", sweep["task"]), "m": m}, "m_delta"))
     if "chi" in sweeps:
         sweep = sweeps["chi"]
         for chi in sweep["values"]:
             jobs.append(Job("CAPE", sweep["task"], spread_episodes(sweep["episodes"]),
-                            {**METHODS["CAPE"], "chi": chi}, "chi"))
+                            {**method_settings("CAPE", sweep["task"]), "chi": chi}, "chi"))
     return jobs
 
 
 def figure_jobs(config: dict, seed: int) -> list[Job]:
     """The 3-D figure's two episodes (CAPE and MPD, every plan recorded) on benchmark episode `seed`."""
     task, inference = config["trajectory_figure"]["task"], config.get("inference", {})
-    return [Job(method, task, (seed,), dict(METHODS[method]), "trajectories", videos=1, record_plans=True,
+    return [Job(method, task, (seed,), method_settings(method, task), "trajectories", videos=1, record_plans=True,
                 inference=dict(inference), tag=f"episode{seed}") for method in ("CAPE", "MPD")]
 
 
@@ -166,6 +192,10 @@ def train(config: dict, out: Path, dataset_root: Path) -> tuple[Path, bool]:
         shutil.move(train_dir, out / f"train.interrupted.{int(time.time())}")
     t = config["train"]
     flags = [f"--{k}={v}" for k, v in t.get("policy", {}).items()]
+    # The checkpoint carries the inference settings the run validated (its shared `inference`, then the
+    # CAPE row's), so that a user who loads it elsewhere plans as the table's CAPE does.
+    inference = {**config.get("inference", {}), **METHODS["CAPE"]}
+    flags += [f"--policy.{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in inference.items()]
     # The CLI by module path, so a venv that is not activated still finds it.
     _run([sys.executable, "-m", "lerobot.scripts.lerobot_train", "--policy.type=cape", "--policy.device=cpu", "--policy.push_to_hub=false",
           f"--dataset.repo_id={DATASET_REPO_ID}", f"--dataset.root={dataset_root}", f"--steps={t['steps']}",
@@ -175,33 +205,70 @@ def train(config: dict, out: Path, dataset_root: Path) -> tuple[Path, bool]:
     return checkpoint, True
 
 
-def _job_worker(policy_path: str, job: Job, out: str, env_kwargs: dict) -> tuple[str, int, float]:
+def train_dp(config: dict, out: Path, dataset_root: Path) -> tuple[Path, bool]:
+    """LeRobot's Diffusion Policy trained by `lerobot-train --policy.type=diffusion` on the same demonstrations
+    (`config["train_dp"]` is that lerobot-train config), and its `cape_dp_guidance` checkpoint under
+    `out/dp_guidance`; returns that and whether it was trained now."""
+    from lerobot_cape.dp_guidance.checkpoint import write_guided_checkpoint
+    from lerobot_cape.dp_guidance.dataset import goal_as_environment_state
+
+    guided = out / "dp_guidance"
+    if (guided / "config.json").exists():
+        print(f"[train_dp] reusing {guided}")
+        return guided, False
+    dp_dataset = out / "dataset_dp"
+    if not (dp_dataset / "meta" / "info.json").exists():
+        shutil.rmtree(dp_dataset, ignore_errors=True)
+        goal_as_environment_state(dataset_root, dp_dataset, DP_DATASET_REPO_ID)
+    train_dir = out / "train_dp"
+    if train_dir.exists():  # an interrupted run: lerobot-train refuses an existing output dir
+        shutil.move(train_dir, out / f"train_dp.interrupted.{int(time.time())}")
+    train_config = out / "train_dp.json"
+    train_config.write_text(json.dumps({**config["train_dp"], "dataset": {"repo_id": DP_DATASET_REPO_ID}}, indent=2))
+    _run([sys.executable, "-m", "lerobot.scripts.lerobot_train", f"--config_path={train_config}",
+          f"--dataset.root={dp_dataset}", f"--output_dir={train_dir}"], out / "train_dp.log")
+    write_guided_checkpoint(train_dir / "checkpoints" / "last" / "pretrained_model", guided)
+    return guided, True
+
+
+def _job_worker(policy_path: str, job: Job, out: str, env_kwargs: dict,
+                done_episodes) -> tuple[str, int, float]:
     from lerobot_cape.evaluation.runner import run_job
 
     started = time.perf_counter()
-    records = run_job(policy_path, job, Path(out), env_kwargs)
+    # The main process draws one bar over every job's episodes; per-job bars from two workers would clash.
+    records = run_job(policy_path, job, Path(out), env_kwargs, show_progress=False,
+                      on_episode=lambda record: done_episodes.put(record.seed))
     return job.name, len(records), time.perf_counter() - started
 
 
-def evaluate(jobs: list[Job], config: dict, out: Path, policy_path: Path, workers: int) -> None:
+def evaluate(jobs: list[Job], config: dict, out: Path, policy_path: Path, workers: int,
+             dp_policy_path: Path | None = None) -> None:
+    """Runs `jobs`; the DP rows' on `dp_policy_path` (a `cape_dp_guidance` checkpoint), the rest on `policy_path`."""
     jobs = [j for j in jobs if not _job_done(out, j)]
     total = sum(len(j.episodes) for j in jobs)
     print(f"[eval] {len(jobs)} jobs, {total} episodes, {workers} worker(s)", flush=True)
     if not jobs:
         return
-    started, finished = time.perf_counter(), 0
     env_kwargs = config.get("env", {})
     # Longest jobs first so the two workers finish together; spawn keeps EGL and torch state per process.
     jobs.sort(key=lambda j: (-len(j.episodes), j.method != "DP+Guidance"))
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-        futures = [pool.submit(_job_worker, str(policy_path), job, str(out), env_kwargs) for job in jobs]
-        for future in as_completed(futures):
-            name, n, seconds = future.result()
-            finished += n
-            elapsed = time.perf_counter() - started
-            eta = elapsed / finished * (total - finished) if finished else 0.0
-            print(f"[eval] {finished}/{total} episodes ({name}: {n} in {seconds:.0f} s); "
-                  f"elapsed {elapsed / 60:.1f} min, about {eta / 60:.1f} min left", flush=True)
+    context = mp.get_context("spawn")
+    with (context.Manager() as manager, ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool,
+          tqdm(total=total, desc="[eval]", unit="episode") as progress):
+        done_episodes = manager.Queue()
+        pending = {pool.submit(_job_worker, str(dp_policy_path if job.overrides.get("planner") in
+                                                DIFFUSION_POLICY_PLANNERS else policy_path),
+                               job, str(out), env_kwargs, done_episodes)
+                   for job in jobs}
+        while pending:
+            finished, pending = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
+            while not done_episodes.empty():
+                done_episodes.get()
+                progress.update()
+            for future in finished:
+                name, n, seconds = future.result()
+                progress.write(f"[eval] {name}: {n} episodes in {seconds:.0f} s")
 
 
 def _job_done(out: Path, job: Job) -> bool:
@@ -209,25 +276,41 @@ def _job_done(out: Path, job: Job) -> bool:
     return path.exists() and len(path.read_text().splitlines()) == len(job.episodes)
 
 
+def _guided_checkpoint(path: Path, out: Path) -> Path:
+    """`path` when it is a `cape_dp_guidance` checkpoint; a `diffusion` one gets its own under `out`."""
+    if json.loads((path / "config.json").read_text()).get("type") != "diffusion":
+        return path
+    from lerobot_cape.dp_guidance.checkpoint import write_guided_checkpoint
+
+    return write_guided_checkpoint(path, out / "dp_guidance")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", type=Path, default=CONFIG_DIR / "reproduce_default.json")
-    parser.add_argument("--full", action="store_true", help="shorthand for --config configs/reproduce_full.json")
+    parser.add_argument("--config", default="reproduce_default",
+                        help="a JSON file, or a bundled config by name (default: reproduce_default)")
+    parser.add_argument("--full", action="store_true", help="shorthand for --config reproduce_full")
     parser.add_argument("--out", type=Path, default=Path("results"))
     parser.add_argument("--policy-path", type=Path, help="evaluate this checkpoint instead of training one")
+    parser.add_argument("--dp-policy-path", type=Path,
+                        help="with --policy-path: the DP rows' checkpoint (type diffusion or cape_dp_guidance); "
+                             "without it they are left out")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     args = parser.parse_args(argv)
-    config_path = CONFIG_DIR / "reproduce_full.json" if args.full else args.config
+    config_path = resolve_config("reproduce_full" if args.full else args.config)
     config = json.loads(config_path.read_text())
     os.environ.setdefault("MUJOCO_GL", "egl")
     args.out.mkdir(parents=True, exist_ok=True)
     from lerobot_cape.envs.scenes import layout_split
 
-    split = layout_split()
+    # The config's env.layout_split, else $CAPE_LAYOUT_SPLIT, else "eval"; every env gets it explicitly.
+    split = layout_split(config.get("env", {}).get("layout_split"))
+    config = {**config, "env": {**config.get("env", {}), "layout_split": split}}
     print(f"[cape-reproduce] config {config_path.name}, {split} layouts: {config.get('description', '')}", flush=True)
 
     clock = StageClock(args.out)
     started = time.perf_counter()
+    dp_policy_path = args.dp_policy_path
     if args.policy_path:
         policy_path = args.policy_path
     else:
@@ -239,8 +322,18 @@ def main(argv: list[str] | None = None) -> None:
         policy_path, trained = train(config, args.out, dataset_root)
         if trained:
             clock.record("train_s", stage_started)
+        stage_started = time.perf_counter()
+        dp_policy_path, trained = train_dp(config, args.out, dataset_root)
+        if trained:
+            clock.record("train_dp_s", stage_started)
+    if dp_policy_path is not None:
+        dp_policy_path = _guided_checkpoint(dp_policy_path, args.out)
     stage_started = time.perf_counter()
-    evaluate(plan_jobs(config), config, args.out, policy_path, args.workers)
+    jobs = plan_jobs(config)
+    if dp_policy_path is None:
+        print("[eval] no DP checkpoint (--dp-policy-path): the DP rows are left out", flush=True)
+        jobs = [j for j in jobs if j.overrides.get("planner") not in DIFFUSION_POLICY_PLANNERS]
+    evaluate(jobs, config, args.out, policy_path, args.workers, dp_policy_path)
     figure = config.get("trajectory_figure")
     if figure:
         figure_seed, why = figure["seed"], "set in the config"
@@ -262,6 +355,7 @@ def main(argv: list[str] | None = None) -> None:
         "layout_split": split,
         "settings": config,
         "policy_path": str(policy_path),
+        "dp_policy_path": None if dp_policy_path is None else str(dp_policy_path),
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.platform()}",
         # Every stage's own time, summed over the invocations that ran it (a resumed run reuses stages).
         **stages,

@@ -1,47 +1,53 @@
 """Runs benchmark episodes of one method on one cell and records every outcome.
 
-Built on LeRobot's own machinery (`make_env_config`/`make_env`, `make_policy`,
-`make_pre_post_processors`, `preprocess_observation`) rather than `lerobot-eval`, because the table
-needs per-episode collision and non-completion outcomes and per-refinement wall times, which
-`eval_info.json` cannot carry. The loop mirrors `lerobot.scripts.lerobot_eval.rollout`.
+Each episode is one call of LeRobot's own `lerobot.scripts.lerobot_eval.rollout` (its seeds, its
+`render_callback` for videos and its `predicted_latents_callback`, called with the policy after every
+`select_action`, for recorded plans), on the env `make_env` builds from the `panda_clutter` config. The
+outcome, path length and path quality come from the env's own per-episode record
+(`envs.metrics.RecordEpisodeMetrics`); this module adds what only the evaluation knows: the method, its
+settings, the policy's plan timings and, for figures, the plans. `lerobot-eval` itself is not used
+because `eval_info.json` carries neither the per-episode collision and non-completion outcomes nor the
+per-refinement wall times.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import numpy as np
+import gymnasium as gym
 import torch
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.factory import make_env, make_env_config, make_env_pre_post_processors
-from lerobot.envs.utils import NEW_ROLLOUT_OPTION, preprocess_observation
 from lerobot.policies.factory import make_policy, make_pre_post_processors
+from lerobot.scripts.lerobot_eval import rollout
 from lerobot.utils.io_utils import write_video
+from tqdm import tqdm
 
-from lerobot_cape.constants import ACTION, ENV_POINT_CLOUD, ENV_POINT_CLOUD_MASK, ENV_STATE, TASK_DESCRIPTION
-from lerobot_cape.evaluation.methods import Job
+from lerobot_cape.constants import ENV_POINT_CLOUD, ENV_POINT_CLOUD_MASK
+from lerobot_cape.dp_guidance.configuration_cape_dp_guidance import CapeDPGuidanceConfig
+from lerobot_cape.envs.metrics import EpisodeMetrics
+from lerobot_cape.evaluation.classical import CLASSICAL_PLANNERS, load_classical_policy
+from lerobot_cape.evaluation.methods import DIFFUSION_POLICY_PLANNERS, Job
+from lerobot_cape.policy.configuration_cape import CapeConfig
 
 ENV_TYPE = "panda_clutter"
 
 
-@dataclass
-class EpisodeRecord:
-    """What one benchmark episode produced; one JSON line in the results."""
+@dataclass(kw_only=True)
+class EpisodeRecord(EpisodeMetrics):
+    """What one benchmark episode produced; one JSON line in the results: the env's record
+    (`EpisodeMetrics`: outcome, path length and quality, clearance, limited-step counts) and the run's."""
 
     study: str
     method: str
     task: str
-    seed: int
     overrides: dict  # the study's own settings (planner, swept values)
     inference: dict  # the run's shared settings
-    outcome: str  # "success" | "collision" | "not_completed"
-    steps: int
-    hand_collision: bool
-    min_clearance: float
-    path_length: float
     first_plan_s: list[float] = field(default_factory=list)
     refinement_s: list[float] = field(default_factory=list)
     wall_s: float = 0.0
@@ -52,14 +58,19 @@ class EpisodeRecord:
 
 
 def load_policy(policy_path: str | Path, env_cfg, overrides: dict):
-    """Loads a `cape` checkpoint with inference-time overrides (planner, guidance_scale, delta, ...)."""
+    """Loads a `cape` checkpoint with inference-time overrides (planner, guidance_scale, delta, ...);
+    a classical planner (`classical.CLASSICAL_PLANNERS`) needs no checkpoint."""
+    if overrides.get("planner") in CLASSICAL_PLANNERS:
+        return load_classical_policy(overrides, ignored={f.name for f in dataclasses.fields(CapeConfig)})
     cfg = PreTrainedConfig.from_pretrained(policy_path)
-    for name, value in overrides.items():
-        if not hasattr(cfg, name):
-            raise ValueError(f"overrides: {name!r} is not a field of {type(cfg).__name__}")
-        setattr(cfg, name, value)
-    cfg.pretrained_path = str(policy_path)
-    cfg.device = "cpu"
+    if overrides.get("planner") in DIFFUSION_POLICY_PLANNERS:
+        overrides = diffusion_policy_settings(cfg, overrides)
+    fields = {f.name for f in dataclasses.fields(cfg)}
+    for name in overrides:
+        if name not in fields:
+            raise ValueError(f"overrides: expected fields of {type(cfg).__name__}, got {name!r}")
+    # replace() runs the config's __post_init__ checks, which setattr would skip (delta=99 would then run).
+    cfg = dataclasses.replace(cfg, **overrides, pretrained_path=str(policy_path), device="cpu")
     policy = make_policy(cfg, env_cfg=env_cfg)
     policy.eval()
     preprocessor, postprocessor = make_pre_post_processors(
@@ -70,15 +81,25 @@ def load_policy(policy_path: str | Path, env_cfg, overrides: dict):
     return policy, preprocessor, postprocessor
 
 
-def _final_value(info: dict, key: str):
-    """A finished sub-env's terminal info, as Gymnasium's same-step autoreset reports it."""
-    source = info.get("final_info", info)
-    value = source[key]
-    return value[0] if isinstance(value, np.ndarray | list) else value
+def diffusion_policy_settings(cfg, overrides: dict) -> dict:
+    """A DP row's settings for its `cape_dp_guidance` checkpoint: the guidance fields the run shares (the
+    CAPE-only ones, as `delta`, do not apply), and guidance_scale 0 for the row without guidance."""
+    if not isinstance(cfg, CapeDPGuidanceConfig):
+        raise ValueError(f"policy_path: expected a cape_dp_guidance checkpoint for planner "
+                         f"{overrides['planner']!r}, got type {cfg.type!r}")
+    fields = {f.name for f in dataclasses.fields(CapeDPGuidanceConfig)}
+    settings = {k: v for k, v in overrides.items() if k in fields}
+    return settings if DIFFUSION_POLICY_PLANNERS[overrides["planner"]] else {**settings, "guidance_scale": 0.0}
 
 
-def run_job(policy_path: str | Path, job: Job, out_dir: Path, env_kwargs: dict | None = None) -> list[EpisodeRecord]:
-    """Runs every episode of `job`; writes `<out_dir>/episodes/<job>.jsonl` and any videos."""
+def run_job(policy_path: str | Path, job: Job, out_dir: Path, env_kwargs: dict | None = None,
+            show_progress: bool = True,
+            on_episode: Callable[[EpisodeRecord], None] | None = None) -> list[EpisodeRecord]:
+    """Runs every episode of `job`; writes `<out_dir>/episodes/<job>.jsonl` and any videos.
+
+    `show_progress`: a progress bar over the job's episodes. `on_episode(record)` is called once per
+    episode of the job as its record is written, resumed ones first (the main job's bar counts them).
+    """
     torch.set_num_threads(1)  # jobs run one per core
     env_cfg = make_env_config(ENV_TYPE, task=job.task, **(env_kwargs or {}))
     envs = make_env(env_cfg, n_envs=1)
@@ -87,85 +108,128 @@ def run_job(policy_path: str | Path, job: Job, out_dir: Path, env_kwargs: dict |
     env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
     fps = env.unwrapped.metadata.get("render_fps", 10) if hasattr(env, "unwrapped") else 10
 
-    records = []
     episodes_path = out_dir / "episodes" / f"{job.name}.jsonl"
     episodes_path.parent.mkdir(parents=True, exist_ok=True)
-    with episodes_path.open("w") as log:
+    # An interrupted job keeps its finished episodes (the seeds make a rerun identical) and drops a line
+    # cut short by the interruption.
+    finished = _finished_records(episodes_path, job.episodes)
+    records = [finished[seed] for seed in job.episodes if seed in finished]
+    episodes_path.write_text("".join(json.dumps(asdict(record)) + "\n" for record in records))
+    progress = tqdm(total=len(job.episodes), initial=len(records), desc=job.name, unit="episode",
+                    disable=not show_progress)
+    for record in records if on_episode else ():
+        on_episode(record)
+    with episodes_path.open("a") as log:
         for index, seed in enumerate(job.episodes):
+            if seed in finished:
+                continue
             render = index < job.videos
             record, frames = _run_episode(env, policy, preprocessor, postprocessor, env_preprocessor,
                                           env_postprocessor, job, seed, render)
             records.append(record)
             log.write(json.dumps(asdict(record)) + "\n")
             log.flush()
+            progress.update()
+            if on_episode:
+                on_episode(record)
             if render:
                 video_path = out_dir / "videos" / f"{job.name}-seed{seed}-{record.outcome}.mp4"
                 video_path.parent.mkdir(parents=True, exist_ok=True)
                 write_video(video_path, frames, fps)
+    progress.close()
     env.close()
     return records
 
 
+def _finished_records(path: Path, seeds) -> dict[int, EpisodeRecord]:
+    """The complete records of `seeds` an earlier, interrupted run of the job left in `path`."""
+    finished = {}
+    for line in path.read_text().splitlines() if path.exists() else []:
+        try:
+            record = EpisodeRecord(**json.loads(line))
+        except (json.JSONDecodeError, TypeError):
+            continue
+        if record.seed in seeds:
+            finished[record.seed] = record
+    return finished
+
+
+class _ResetHook(gym.vector.VectorWrapper):
+    """Calls `on_reset(env, observation, info)` after each reset. LeRobot's rollout has no hook between
+    its reset and the first `select_action` (its `render_callback` gets the env alone, without the
+    reset's observation and info), and the OMPL (true geometry) planner needs the layout there."""
+
+    def __init__(self, env: gym.vector.VectorEnv, on_reset: Callable):
+        super().__init__(env)
+        self.on_reset = on_reset
+
+    def reset(self, *, seed=None, options=None):
+        observation, info = self.env.reset(seed=seed, options=options)
+        self.on_reset(self.env, observation, info)
+        return observation, info
+
+    # VectorWrapper forwards neither; the rollout calls both.
+    def call(self, name: str, *args, **kwargs):
+        return self.env.call(name, *args, **kwargs)
+
+    def get_attr(self, name: str):
+        return self.env.get_attr(name)
+
+
+class _EpisodeObserver:
+    """What one episode's rollout shows the runner: the layout and first cloud at reset, a frame after
+    every env update (`render_callback`), the plan after every `select_action`."""
+
+    def __init__(self, policy, render: bool, record_plans: bool):
+        self.policy, self.render, self.record_plans = policy, render, record_plans
+        self.frames, self.plans = [], []
+        self.cloud, self.obstacles, self.started = None, None, None
+
+    def on_reset(self, env, observation, info) -> None:
+        layout = env.call("layout")[0]
+        if hasattr(self.policy, "set_scene"):  # the true-geometry planner reads the layout; nothing else does
+            self.policy.set_scene(layout, int(info["initial_pose"][0]))
+        if self.record_plans:
+            self.cloud = observation[ENV_POINT_CLOUD][0][observation[ENV_POINT_CLOUD_MASK][0] > 0.5]
+            self.obstacles = [asdict(o) for o in layout.obstacles]
+        self.started = time.perf_counter()
+
+    def after_env_update(self, env) -> None:
+        if self.render:
+            self.frames.append(env.call("render")[0])
+
+    def after_select_action(self, policy) -> None:
+        if self.record_plans:
+            self.plans.append(policy.planned_trajectory()[0, :, :3].tolist())
+
+
 def _run_episode(env, policy, preprocessor, postprocessor, env_preprocessor, env_postprocessor,
                  job: Job, seed: int, render: bool):
-    policy.reset()
+    observer = _EpisodeObserver(policy, render, job.record_plans)
     torch.manual_seed(seed)  # the sampler's noise, so a rerun of an episode gives the same outcome
     # The policy's timing lists span its lifetime; this episode's entries are the ones added below.
     first_plans_before, refinements_before = len(policy.first_plan_wall_times), len(policy.refinement_wall_times)
-    observation, info = env.reset(seed=[seed], options={NEW_ROLLOUT_OPTION: True})
-    frames = [env.call("render")[0]] if render else []
-    positions = [observation[ENV_STATE][0, :3].copy()]
-    cloud = observation[ENV_POINT_CLOUD][0][observation[ENV_POINT_CLOUD_MASK][0] > 0.5]
-    obstacles = [asdict(o) for o in env.call("layout")[0].obstacles] if job.record_plans else None
-    plans = []
-    max_steps = env.call("_max_episode_steps")[0]
-    started = time.perf_counter()
-    outcome, hand_collision, min_clearance, steps = "not_completed", False, float("inf"), 0
-    for steps in range(1, max_steps + 1):
-        batch = preprocess_observation(observation)
-        batch["task"] = [TASK_DESCRIPTION]
-        batch = preprocessor(env_preprocessor(batch))
-        with torch.inference_mode():
-            action = policy.select_action(batch)
-        action = env_postprocessor({ACTION: postprocessor(action)})[ACTION]
-        if job.record_plans:
-            plans.append(policy.planned_trajectory()[0, :, :3].tolist())
-        observation, _, terminated, truncated, info = env.step(action.cpu().numpy())
-        if render:
-            frames.append(env.call("render")[0])
-        if not (terminated[0] or truncated[0]):
-            positions.append(observation[ENV_STATE][0, :3].copy())
-            continue
-        # Same-step autoreset: `observation` already belongs to the next episode.
-        positions.append(np.asarray(info["final_obs"][0][ENV_STATE][:3]))
-        outcome = str(_final_value(info, "outcome"))
-        hand_collision = bool(_final_value(info, "hand_collision"))
-        min_clearance = float(_final_value(info, "min_clearance"))
-        if outcome == "running":  # truncated at the horizon without collision
-            outcome = "not_completed"
-        break
-    wall = time.perf_counter() - started
-    first_plan = policy.first_plan_wall_times[first_plans_before:]
-    refinements = policy.refinement_wall_times[refinements_before:]
-    path = np.asarray(positions)
+    rollout(_ResetHook(env, observer.on_reset), policy, env_preprocessor, env_postprocessor, preprocessor,
+            postprocessor, seeds=[seed], render_callback=observer.after_env_update,
+            predicted_latents_callback=observer.after_select_action)
+    wall = time.perf_counter() - observer.started
+    metrics = env.call("episode_metrics")[0]
+    if metrics is None or metrics.seed != seed:
+        raise RuntimeError(f"episode_metrics: expected the record of seed {seed}, got {metrics!r}")
     record = EpisodeRecord(
+        **asdict(metrics),
         study=job.study,
         method=job.method,
         task=job.task,
-        seed=seed,
         overrides=dict(job.overrides),
         inference=dict(job.inference),
-        outcome=outcome,
-        steps=steps,
-        hand_collision=hand_collision,
-        min_clearance=min_clearance,
-        path_length=float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()) if len(path) > 1 else 0.0,
-        first_plan_s=first_plan,
-        refinement_s=refinements,
+        first_plan_s=policy.first_plan_wall_times[first_plans_before:],
+        refinement_s=policy.refinement_wall_times[refinements_before:],
         wall_s=wall,
-        executed=[p.tolist() for p in positions] if job.record_plans else None,
-        plans=plans if job.record_plans else None,
-        obstacle_points=cloud[:: max(1, len(cloud) // 600)].tolist() if job.record_plans else None,
-        obstacles=obstacles,
+        executed=env.call("tcp_path")[0].tolist() if job.record_plans else None,
+        plans=observer.plans if job.record_plans else None,
+        obstacle_points=(observer.cloud[:: max(1, len(observer.cloud) // 600)].tolist()
+                         if job.record_plans else None),
+        obstacles=observer.obstacles,
     )
-    return record, frames
+    return record, observer.frames

@@ -1,4 +1,10 @@
-"""The collision cost that guides denoising: a sphere around the end-effector against an obstacle cloud."""
+"""The collision cost that guides denoising, and the penetration the prior-quality check reads.
+
+The end-effector is a set of spheres fixed in the tool (TCP) frame: the paper's single sphere of radius
+r_eef at the TCP, or `HAND_SPHERES`, which cover the Panda hand and its fingers and are placed by each
+waypoint's 6-D rotation, so that guidance can also turn the hand; "hand_wrist_sphere" adds the paper's
+sphere to the hand and wrist spheres, for a partial (wrist-camera) cloud.
+"""
 
 from __future__ import annotations
 
@@ -8,21 +14,91 @@ import torch
 from torch import Tensor
 
 from lerobot_cape.policy.diffusion import PointCloud
+from lerobot_cape.rotations import rot6d_to_matrix_torch
+
+# The Panda hand in the TCP frame (z along the fingers towards their tips, y across the fingers; the
+# frame of the `tcp` site of lerobot_cape/robot/panda_model.py, which the state's 6-D rotation
+# describes): (x, y, z, radius) in metres. Fitted to the vertices of Franka's collision hulls of the hand
+# and fingers in that model (hand: x +-0.032, y -0.104..0.100, z -0.129..-0.037; fingers: y +-0.040..0.066,
+# z -0.045..0.009): every vertex lies inside a sphere (tests/policy/test_prior_quality.py checks it on the
+# model). The last sphere reaches the back of the hand, 0.157 m behind the TCP (its fin, 0.156 m).
+HAND_SPHERES: tuple[tuple[float, float, float, float], ...] = (
+    (0.0, 0.053, -0.018, 0.032),  # left finger
+    (0.0, -0.053, -0.018, 0.032),  # right finger
+    (0.0, 0.0, -0.083, 0.053),  # palm, centre
+    (0.0, 0.07, -0.083, 0.053),  # palm, left end
+    (0.0, -0.07, -0.083, 0.053),  # palm, right end
+    (0.0, 0.0, -0.125, 0.032),  # back of the hand at the flange
+)
+# Link 7, rigid with the hand, in the same frame (its hull: x +-0.044, y -0.054..0.088 with the fin,
+# z -0.158..-0.104): for "hand_wrist", where the arm's own collisions start at the wrist.
+LINK7_SPHERES: tuple[tuple[float, float, float, float], ...] = (
+    (0.0, -0.015, -0.132, 0.056),
+    (0.0, 0.045, -0.132, 0.056),
+)
+COLLISION_GEOMETRIES = ("sphere", "hand", "hand_wrist", "hand_wrist_sphere")
+_FAR = 1000.0  # m: where padding rows of the cloud are put for the nearest-point search
+
+
+def end_effector_spheres(geometry: str, sphere_radius: float) -> tuple[Tensor, Tensor]:
+    """(S, 3) sphere centres in the TCP frame and (S,) radii of `geometry` ("sphere": the paper's)."""
+    if geometry == "sphere":
+        return torch.zeros(1, 3), torch.tensor([sphere_radius])
+    if geometry in ("hand", "hand_wrist", "hand_wrist_sphere"):
+        spheres = torch.tensor(HAND_SPHERES + (LINK7_SPHERES if geometry != "hand" else ()))
+        if geometry == "hand_wrist_sphere":
+            spheres = torch.cat([spheres, torch.tensor([[0.0, 0.0, 0.0, sphere_radius]])])
+        return spheres[:, :3], spheres[:, 3]
+    raise ValueError(f"collision_geometry: expected one of {COLLISION_GEOMETRIES}, got {geometry!r}")
+
+
+def sphere_centres(poses: Tensor, offsets: Tensor) -> Tensor:
+    """(..., 9) world poses and (S, 3) offsets in the TCP frame -> (..., S, 3) sphere centres in metres."""
+    positions = poses[..., :3].unsqueeze(-2)
+    if offsets.shape[0] == 1 and not offsets.any():
+        return positions  # the paper's sphere at the TCP: no rotation needed
+    rotations = rot6d_to_matrix_torch(poses[..., 3:9])
+    return positions + torch.einsum("...ij,sj->...si", rotations, offsets.to(poses.dtype))
+
+
+def nearest_obstacle_distance(centres: Tensor, point_cloud: PointCloud) -> Tensor:
+    """(B, M, 3) points -> (B, M) distance to the nearest real cloud point (inf for an empty cloud).
+
+    The paper uses PyTorch3D's Chamfer distance; `torch.cdist` over (M, P) does the same one-sided
+    nearest neighbour without the dependency. The nearest point is found without autograd and the
+    distance to it recomputed with autograd: the same gradient as differentiating the min over all P
+    distances, at a fraction of the backward cost.
+    """
+    if point_cloud.points.shape[1] == 0:
+        # Kept attached to `centres` so that a cost built on it still has a (zero) gradient.
+        return centres[..., 0] * 0.0 + torch.inf
+    points = point_cloud.points.to(centres.dtype)
+    with torch.no_grad():
+        # Padding rows are moved 1 km away instead of masking the (M, P) distances: the same nearest real
+        # point, and masking the broadcast distance matrix took 1.5 ms of a 2.2 ms hand-guidance step.
+        far = torch.where(point_cloud.mask.unsqueeze(-1), points, torch.full_like(points, _FAR))
+        nearest_index = torch.cdist(centres, far).argmin(dim=-1)
+    nearest_point = points.gather(1, nearest_index.unsqueeze(-1).expand(-1, -1, 3))
+    nearest = torch.linalg.vector_norm(centres - nearest_point, dim=-1)
+    # A point with no real point in the cloud (all masked) is infinitely far: no cost.
+    empty = ~point_cloud.mask.any(dim=1, keepdim=True)
+    return torch.where(empty, torch.full_like(nearest, torch.inf), nearest)
 
 
 class SphereCollisionCost:
-    """L_guidance of the paper: sum over waypoints of max(0, r_eef + epsilon - d(p)).
+    """L_guidance of the paper: sum over waypoints (and spheres) of max(0, r + epsilon - d(c)).
 
-    d(p) is the distance from the waypoint position p (metres) to the nearest real point of the cloud; the
-    paper uses PyTorch3D's Chamfer distance, here `torch.cdist` over (N, P) does the same one-sided nearest
-    neighbour without the dependency and is fast enough for thousands of points. Masked points are ignored;
-    an empty cloud (no points, or an all-zero mask) costs 0.
+    d(c) is the distance from a sphere centre c (metres) to the nearest real point of the cloud. With the
+    paper's geometry there is one sphere of radius r_eef at the waypoint position p. Masked points are
+    ignored; an empty cloud (no points, or an all-zero mask) costs 0.
 
     Args:
-        sphere_radius: r_eef (m).
-        safety_margin: epsilon (m).
+        sphere_radius: r_eef (m), the paper's sphere (geometry "sphere").
+        safety_margin: epsilon (m), added to every sphere's radius.
         positions_in_metres: maps a normalised trajectory (B, N, d) to its positions (B, N, 3) in metres,
             differentiably, so that the gradient reaches the normalised trajectory.
+        poses_in_world: the same for the whole pose (B, N, 9); needed by the "hand" geometry only.
+        geometry: "sphere" (the paper's) or "hand" (`HAND_SPHERES`, turned by the waypoint's rotation).
     """
 
     def __init__(
@@ -30,26 +106,31 @@ class SphereCollisionCost:
         sphere_radius: float,
         safety_margin: float,
         positions_in_metres: Callable[[Tensor], Tensor],
+        poses_in_world: Callable[[Tensor], Tensor] | None = None,
+        geometry: str = "sphere",
     ):
+        self.offsets, self.radii = end_effector_spheres(geometry, sphere_radius)
+        if geometry != "sphere" and poses_in_world is None:
+            raise ValueError(f"poses_in_world: expected a callable for geometry {geometry!r}, got None")
+        self.geometry = geometry
         self.clearance = sphere_radius + safety_margin
+        self.safety_margin = safety_margin
         self.positions_in_metres = positions_in_metres
+        self.poses_in_world = poses_in_world
 
     def __call__(self, tau: Tensor, point_cloud: PointCloud) -> Tensor:
         """(B, N, d) normalised trajectories -> (B,) cost in metres."""
-        positions = self.positions_in_metres(tau)
-        if point_cloud.points.shape[1] == 0:
-            return positions.sum(dim=(1, 2)) * 0.0
-        # The nearest point is found without autograd; the distance to it is then recomputed with autograd,
-        # which has the same gradient as differentiating the min over all P distances, at a fraction of
-        # the backward cost.
-        with torch.no_grad():
-            distances = torch.cdist(positions, point_cloud.points.to(positions.dtype))
-            distances = distances.masked_fill(~point_cloud.mask.unsqueeze(1), torch.inf)
-            nearest_distance, nearest_index = distances.min(dim=-1)
-        nearest_point = point_cloud.points.to(positions.dtype).gather(
-            1, nearest_index.unsqueeze(-1).expand(-1, -1, 3)
-        )
-        nearest = torch.linalg.vector_norm(positions - nearest_point, dim=-1)
-        # A waypoint with no real point in the cloud (empty cloud) is infinitely far: no cost.
-        nearest = torch.where(torch.isinf(nearest_distance), torch.full_like(nearest, torch.inf), nearest)
-        return torch.relu(self.clearance - nearest).sum(dim=-1)
+        if self.geometry == "sphere":
+            positions = self.positions_in_metres(tau)
+            if point_cloud.points.shape[1] == 0:
+                return positions.sum(dim=(1, 2)) * 0.0
+            return torch.relu(self.clearance - nearest_obstacle_distance(positions, point_cloud)).sum(dim=-1)
+        return self.penetration(self.poses_in_world(tau), point_cloud, self.safety_margin).sum(dim=(1, 2))
+
+    def penetration(self, poses: Tensor, point_cloud: PointCloud, margin: float) -> Tensor:
+        """(B, M, 9) world poses -> (B, M, S): how far (m) each sphere, grown by `margin`, enters the cloud."""
+        centres = sphere_centres(poses, self.offsets)
+        batch, count, spheres, _ = centres.shape
+        distance = nearest_obstacle_distance(centres.reshape(batch, count * spheres, 3), point_cloud)
+        radii = self.radii.to(poses.dtype) + margin
+        return torch.relu(radii - distance.view(batch, count, spheres))

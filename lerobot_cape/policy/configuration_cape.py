@@ -14,6 +14,7 @@ from lerobot.optim.optimizers import AdamConfig
 from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 
 from lerobot_cape.constants import ACTION, OBS_GOAL, OBS_STATE, POSE_DIM
+from lerobot_cape.policy.collision_cost import COLLISION_GEOMETRIES
 
 PLANNERS = ("cape", "mpd", "mpd_refine", "dp_guidance")
 PRIOR_RESAMPLINGS = ("interpolate", "pad")
@@ -24,8 +25,12 @@ def require_cape_checkpoint(pretrained_name_or_path: str | Path) -> None:
     """Raise a ValueError when a local checkpoint's config.json is of another policy type."""
     config_file = Path(pretrained_name_or_path) / CONFIG_NAME
     if os.path.isfile(config_file):
-        with open(config_file) as f:
-            saved_type = json.load(f).get("type")
+        try:
+            saved_type = json.loads(Path(config_file).read_text()).get("type")
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise ValueError(
+                f"{config_file}: expected the policy config as JSON, got unreadable text ({error})"
+            ) from error
         if saved_type != "cape":
             raise ValueError(
                 f"{config_file}: expected a checkpoint of policy type 'cape', got type {saved_type!r}"
@@ -119,6 +124,45 @@ class CapeConfig(PreTrainedConfig):
         safety_margin: epsilon, safety distance (m) added to the radius in the cost.
         workspace_margin: a goal whose position lies outside the training positions' bounding box (action
             statistics min/max) enlarged by this margin (m) on every side is rejected with a ValueError.
+        collision_geometry: the end-effector in the collision cost (and the prior-quality check).
+            "sphere" (default): the paper's single sphere of radius `sphere_radius` at the TCP. "hand":
+            the spheres of `collision_cost.HAND_SPHERES`, fixed in the TCP frame over the Panda hand and
+            fingers and placed by each waypoint's 6-D rotation, so that guidance can also turn the hand
+            (the paper's sphere leaves the hand's corners at r + epsilon: 185 of 196 CAPE collisions
+            of the full run were the hand's). "hand_wrist": those and `LINK7_SPHERES` over link 7, which is
+            rigid with the hand (the wrist, where arm-only collisions start). "hand_wrist_sphere": those
+            and the paper's sphere at the TCP, for a cloud that only shows what a camera has seen so far
+            (wrist regime): the hand's spheres fit the seen surfaces tightly, and on validation medium_wrist
+            the hand hit obstacles the wrist camera had barely seen (in 8 of 9 collisions the obstacle had
+            no point in the first cloud, in 4 under 45 points at the collision step); the sphere's
+            clearance below the fingers keeps the hand higher (mean TCP height over the first 10 steps
+            0.227 m with the sphere, 0.174 m with the hand's spheres), clear of what is not yet seen. `safety_margin` is added to every sphere.
+        guide_rotation: with a "hand" geometry, whether guidance also turns the hand (the cost's gradient
+            w.r.t. the waypoints' 6-D rotation); False moves positions only, as the paper's sphere does.
+        plan_candidates: K plans from Gaussian noise drawn in one batched network call whenever a planner
+            plans from noise (every first plan; every re-plan of "mpd_refine" and "dp_guidance"); the
+            one with the lowest collision cost along its segments (the check's `plan_cost`), path length
+            breaking ties, is kept. 1 (default): the paper's single plan.
+        prior_check: after every plan, check whether its next `prior_check_waypoints` segments are still
+            in collision (the end-effector geometry, grown by `prior_check_margin`, overlapping the cloud
+            at `prior_check_points_per_segment` samples per segment) and, where they are, climb the
+            escalation ladder: `escalation_deltas` (CAPE refinements only: the prior re-noised to that
+            level), then, with `escalation_fresh`, fresh plans from noise; `escalation_candidates`
+            candidates per rung in one batched network call, the best kept. False (default): the
+            paper's planners, which never check.
+        prior_check_waypoints: segments checked from the current state (the next prefix and a little
+            beyond it; a collision further ahead is left to later refinements, with a fresher cloud).
+        prior_check_points_per_segment: samples per segment between two waypoints (a plan's waypoints
+            can straddle an obstacle the segment runs through).
+        prior_check_margin: metres added to every sphere's radius by the check and by the candidates'
+            ranking cost (not the guidance's `safety_margin`, so a plan guidance keeps within its margin
+            does not fire).
+        escalation_deltas: the ladder's re-noise rungs, increasing noise levels (each a CAPE refinement of
+            the same prior from that level: more freedom to leave a bad mode, more network passes); a
+            level at or below `delta` is skipped (it is no further from the prior than the refinement).
+        escalation_fresh: the ladder's last rung: fresh plans from Gaussian noise (T passes), for every
+            planner.
+        escalation_candidates: candidates per rung, denoised as one batch.
         optimizer_lr: Adam learning rate.
         optimizer_betas: Adam betas.
         optimizer_eps: Adam epsilon.
@@ -160,6 +204,16 @@ class CapeConfig(PreTrainedConfig):
     sphere_radius: float = 0.08
     safety_margin: float = 0.06
     workspace_margin: float = 0.05
+    collision_geometry: str = "sphere"
+    guide_rotation: bool = True
+    plan_candidates: int = 1
+    prior_check: bool = False
+    prior_check_waypoints: int = 4
+    prior_check_points_per_segment: int = 4
+    prior_check_margin: float = 0.0
+    escalation_deltas: tuple[int, ...] = (6,)
+    escalation_fresh: bool = True
+    escalation_candidates: int = 4
 
     optimizer_lr: float = 1e-4
     optimizer_betas: tuple[float, float] = (0.9, 0.999)
@@ -196,6 +250,33 @@ class CapeConfig(PreTrainedConfig):
             raise ValueError(f"guidance_space: expected one of {GUIDANCE_SPACES}, got {self.guidance_space!r}")
         if self.guidance_scale < 0:
             raise ValueError(f"guidance_scale: expected lambda >= 0, got {self.guidance_scale}")
+        self.escalation_deltas = tuple(self.escalation_deltas)
+        if self.collision_geometry not in COLLISION_GEOMETRIES:
+            raise ValueError(
+                f"collision_geometry: expected one of {COLLISION_GEOMETRIES}, got {self.collision_geometry!r}"
+            )
+        for name in ("plan_candidates", "escalation_candidates", "prior_check_waypoints",
+                     "prior_check_points_per_segment"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}: expected an integer >= 1, got {value!r}")
+        if self.prior_check_waypoints > self.horizon - 1:
+            raise ValueError(
+                f"prior_check_waypoints: expected at most horizon - 1 = {self.horizon - 1} segments, got "
+                f"{self.prior_check_waypoints}"
+            )
+        if not -self.safety_margin - self.sphere_radius < self.prior_check_margin < 1.0:
+            raise ValueError(
+                f"prior_check_margin: expected a margin in metres above -(sphere_radius + safety_margin) "
+                f"and below 1, got {self.prior_check_margin}"
+            )
+        if any(not 1 <= d <= self.num_diffusion_steps for d in self.escalation_deltas) or list(
+            self.escalation_deltas
+        ) != sorted(set(self.escalation_deltas)):
+            raise ValueError(
+                f"escalation_deltas: expected increasing noise levels in 1..num_diffusion_steps="
+                f"{self.num_diffusion_steps}, got {self.escalation_deltas}"
+            )
         if self.starts_per_sample < 1:
             raise ValueError(f"starts_per_sample: expected >= 1, got {self.starts_per_sample}")
         if self.scheduler_warmup_steps is not None and self.scheduler_warmup_steps < 0:

@@ -6,6 +6,7 @@ import torch
 from torch import Tensor
 
 from lerobot_cape.constants import OBS_GOAL, OBS_POINT_CLOUD, OBS_POINT_CLOUD_MASK, OBS_STATE
+from lerobot_cape.rotations import degenerate_rot6d
 
 # Components of two poses closer than this (in world units) count as equal.
 EQUAL_POSE_TOLERANCE = 1e-4
@@ -23,7 +24,11 @@ def _require_tensor(batch: dict, key: str, form: str) -> Tensor:
                          f"(keys: {sorted(batch)})")
     value = batch[key]
     if not isinstance(value, Tensor):
-        raise ValueError(f"{key}: expected a tensor of shape {form}, got {type(value).__name__}")
+        raise ValueError(
+            f"{key}: expected a tensor of shape {form}, got {type(value).__name__}; pass the observation "
+            f"through the policy's preprocessor (make_pre_post_processors), which converts numpy arrays "
+            f"and normalises the poses"
+        )
     return value
 
 
@@ -81,4 +86,16 @@ def validate_goal_in_workspace(goal_world: Tensor, low: Tensor, high: Tensor, ma
             f"{OBS_GOAL}: expected a goal position inside the training workspace "
             f"[{(low - margin).tolist()}, {(high + margin).tolist()}] m (dataset bounding box +/- "
             f"{margin} m), got {position[index].tolist()} (batch index {index})"
+        )
+
+
+def validate_goal_rotation(goal_world: Tensor) -> None:
+    """Reject a goal whose 6-D rotation (world units) has a zero column or two parallel ones, as the env
+    refuses such an action: it names no orientation."""
+    degenerate = torch.as_tensor(degenerate_rot6d(goal_world[:, 3:9].detach().cpu().numpy()))
+    if degenerate.any():
+        index = int(degenerate.nonzero()[0])
+        raise ValueError(
+            f"{OBS_GOAL}: expected a 6-D rotation with two non-zero, non-parallel columns, got "
+            f"{goal_world[index, 3:9].tolist()} (batch index {index})"
         )

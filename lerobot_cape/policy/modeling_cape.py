@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import json
 from collections import deque
 from importlib.resources import files
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F  # noqa: N812
 from huggingface_hub import ModelCard, ModelCardData
 from huggingface_hub.constants import HF_HUB_OFFLINE
 from lerobot.policies.pretrained import PreTrainedPolicy, _build_card_context
+from safetensors import SafetensorError
+from safetensors.torch import load_file
 from torch import Tensor, nn
 
 from lerobot_cape.constants import ACTION, OBS_GOAL, OBS_STATE
@@ -19,9 +23,16 @@ from lerobot_cape.policy.diffusion import DiffusionSchedule, PointCloud, TaskCon
 from lerobot_cape.policy.inputs import (
     validate_goal_differs_from_start,
     validate_goal_in_workspace,
+    validate_goal_rotation,
     validate_observation,
 )
-from lerobot_cape.policy.planning import GuidedDenoiser, RecedingHorizonPlanner, initial_planning
+from lerobot_cape.policy.planning import (
+    EscalationLadder,
+    GuidedDenoiser,
+    PriorQualityCheck,
+    RecedingHorizonPlanner,
+    initial_planning,
+)
 from lerobot_cape.policy.trajectory import sample_start_points
 from lerobot_cape.policy.unet import ContextEncoder, TemporalUNet
 
@@ -39,8 +50,11 @@ class CapePolicy(PreTrainedPolicy):
         inference settings are read again at every reset.
       - `planned_trajectory()` -> the current plan (B, N, 9) in world units, or None before the first plan.
       - `first_plan_wall_times`, `refinement_wall_times`: seconds per planning call (one batched pass of
-        Algorithm 1 over all environments). Re-plans of every planner count as refinements ("mpd" has
-        none). They accumulate across resets; clear them yourself.
+        Algorithm 1 over all environments, the prior-quality check and its escalations included).
+        Re-plans of every planner count as refinements ("mpd" has none). They accumulate across
+        resets; clear them yourself.
+      - `first_plan_rungs`, `refinement_rungs`: escalation rungs climbed at each of those calls (0: the
+        prior-quality check did not fire), with `config.prior_check` only; they accumulate likewise.
     """
 
     config_class = CapeConfig
@@ -58,13 +72,38 @@ class CapePolicy(PreTrainedPolicy):
         self.model = CapeModel(config, dataset_stats)
         self.first_plan_wall_times: list[float] = []
         self.refinement_wall_times: list[float] = []
+        self.first_plan_rungs: list[int] = []
+        self.refinement_rungs: list[int] = []
         self.reset()
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, **kwargs) -> CapePolicy:
-        """LeRobot's loader (config.json, model.safetensors), refusing a checkpoint of another policy type."""
+        """LeRobot's loader (config.json, model.safetensors), refusing a checkpoint of another policy type
+        and, by one error naming the file, a missing, corrupt or non-finite weights file or a corrupt
+        processor file (`make_pre_post_processors` would read it next)."""
         require_cape_checkpoint(pretrained_name_or_path)
+        _require_readable_processor_files(Path(pretrained_name_or_path))
         return super().from_pretrained(pretrained_name_or_path, **kwargs)
+
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        """LeRobot's weight loading; a file it would fail on bare, or load with NaN weights, names itself."""
+        path = Path(model_file)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: expected the policy's weights, got no such file")
+        try:
+            model = super()._load_as_safetensor(model, model_file, map_location, strict)
+        except SafetensorError as error:
+            raise ValueError(
+                f"{path}: expected a safetensors file, got a truncated or corrupt one ({error})"
+            ) from error
+        for name, tensor in model.state_dict().items():
+            # Infinite action statistics mean "saved without dataset statistics" (CapeModel); NaN never does.
+            statistics = name.endswith(("action_min", "action_max"))
+            bad = torch.isnan(tensor) if statistics else ~torch.isfinite(tensor)
+            if bad.any():
+                raise ValueError(f"{path}: expected finite weights, got NaN or inf in {name!r}")
+        return model
 
     def get_optim_params(self):
         return self.parameters()
@@ -78,8 +117,13 @@ class CapePolicy(PreTrainedPolicy):
             m=self.config.m,
             delta=self.config.delta,
             prior_resampling=self.config.prior_resampling,
+            plan_candidates=self.config.plan_candidates,
+            check=self.model.prior_quality_check(),
+            ladder=self.model.escalation_ladder(),
             first_plan_wall_times=self.first_plan_wall_times,
             refinement_wall_times=self.refinement_wall_times,
+            first_plan_rungs=self.first_plan_rungs,
+            refinement_rungs=self.refinement_rungs,
         )
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict | None]:
@@ -135,6 +179,7 @@ class CapePolicy(PreTrainedPolicy):
             self.model.unnormalize(goal), self.model.position_low, self.model.position_high,
             self.config.workspace_margin,
         )
+        validate_goal_rotation(self.model.unnormalize(goal))
         if history is None:
             history = deque([state] * self.config.history_length, maxlen=self.config.history_length)
         elif not history:
@@ -192,7 +237,40 @@ class CapePolicy(PreTrainedPolicy):
             f"| guidance start step chi | {c.chi} |\n"
             f"| collision sphere radius | {c.sphere_radius} m |\n"
             f"| safety margin | {c.safety_margin} m |\n"
+            f"| collision geometry | `{c.collision_geometry}` |\n"
+            f"| plans from noise, best of K | {c.plan_candidates} |\n"
+            f"| prior-quality check | {_check_summary(c)} |\n"
+            f"\nGuidance convention: {_guidance_convention(c)}\n"
         )
+
+
+def _guidance_convention(c: CapeConfig) -> str:
+    if c.guidance_space == "metric":
+        return (f"metric: each guided step moves a waypoint by -{c.guidance_scale} * grad_p L metres, the same "
+                "along every axis.")
+    return (f"normalized (the paper's and MPD's): the step -{c.guidance_scale} * grad L is taken on the "
+            "min-max-normalised trajectory, so its size in metres depends on the dataset's workspace box.")
+
+
+def _check_summary(c: CapeConfig) -> str:
+    if not c.prior_check:
+        return "off (the paper's planners)"
+    rungs = [f"re-noise to delta {d}" for d in c.escalation_deltas if c.delta < d < c.num_diffusion_steps]
+    rungs += ["fresh plans from noise"] if c.escalation_fresh else []
+    return (f"next {c.prior_check_waypoints} segments, {c.prior_check_points_per_segment} samples each, margin "
+            f"{c.prior_check_margin} m; escalation: {', then '.join(rungs) or 'none'}, "
+            f"{c.escalation_candidates} candidates per rung")
+
+
+def _require_readable_processor_files(directory: Path) -> None:
+    """Each saved processor file of a local checkpoint (policy_preprocessor.json and its state files) parses."""
+    for path in sorted(directory.glob("policy_*processor*")) if directory.is_dir() else []:
+        try:
+            json.loads(path.read_text()) if path.suffix == ".json" else load_file(path)
+        except (json.JSONDecodeError, UnicodeDecodeError, SafetensorError) as error:
+            raise ValueError(
+                f"{path}: expected a readable {path.suffix[1:]} processor file, got a corrupt one ({error})"
+            ) from error
 
 
 def _require_episodes_fit_window(dataset_meta, max_demonstration_length: int) -> None:
@@ -237,7 +315,8 @@ class CapeModel(nn.Module):
             self.action_min.copy_(torch.as_tensor(dataset_stats[ACTION]["min"], dtype=torch.float32).flatten())
             self.action_max.copy_(torch.as_tensor(dataset_stats[ACTION]["max"], dtype=torch.float32).flatten())
         self.collision_cost = SphereCollisionCost(
-            config.sphere_radius, config.safety_margin, positions_in_metres=self.positions_in_metres
+            config.sphere_radius, config.safety_margin, positions_in_metres=self.positions_in_metres,
+            poses_in_world=self.unnormalize, geometry=config.collision_geometry,
         )
 
     @property
@@ -279,8 +358,34 @@ class CapeModel(nn.Module):
         return GuidedDenoiser(
             eps_model=self.eps, cost=self.collision_cost, schedule=self.schedule, chi=c.chi,
             guidance_scale=c.guidance_scale, clip_denoised=c.clip_denoised,
-            gradient_preconditioner=self.metric_preconditioner() if c.guidance_space == "metric" else None,
+            gradient_preconditioner=self.gradient_preconditioner(),
         )
+
+    def gradient_preconditioner(self) -> Tensor | None:
+        """Per pose dimension: the metric step's scaling, and zero on the rotation without `guide_rotation`."""
+        c = self.config
+        preconditioner = self.metric_preconditioner() if c.guidance_space == "metric" else None
+        if c.collision_geometry != "sphere" and not c.guide_rotation:
+            preconditioner = torch.ones_like(self.action_max) if preconditioner is None else preconditioner.clone()
+            preconditioner[3:] = 0.0
+        return preconditioner
+
+    def prior_quality_check(self) -> PriorQualityCheck:
+        """The check after each plan; its `plan_cost` also ranks best-of-K candidates."""
+        c = self.config
+        return PriorQualityCheck(
+            cost=self.collision_cost, poses_in_world=self.unnormalize, waypoints=c.prior_check_waypoints,
+            points_per_segment=c.prior_check_points_per_segment, margin=c.prior_check_margin,
+        )
+
+    def escalation_ladder(self) -> EscalationLadder | None:
+        """The rungs climbed when the check fires (None without `prior_check`)."""
+        c = self.config
+        if not c.prior_check:
+            return None
+        levels = tuple(d for d in c.escalation_deltas if d > c.delta and d < c.num_diffusion_steps)
+        levels += (c.num_diffusion_steps,) if c.escalation_fresh else ()
+        return EscalationLadder(self.prior_quality_check(), levels, c.escalation_candidates)
 
     def metric_preconditioner(self) -> Tensor:
         """(2 / span)^2 per dimension: turns the gradient w.r.t. the normalised trajectory into the step

@@ -4,16 +4,22 @@ The while-loop of Algorithm 2 is the environment rollout (LeRobot calls `select_
 each planner keeps the current plan tau_0 and hands out its waypoints; it (re)plans when a prefix of m
 waypoints has been executed. Waypoint 0 of every plan is the current state, the executed targets are
 waypoints 1..m.
+
+Beyond the paper (its Conclusion leaves "how to determine prior quality" open): a prior-quality check
+after each plan (`PriorQualityCheck`) and, when it fires, an escalation ladder of batched candidates,
+re-noised priors at higher levels first, then fresh plans from noise (`RecedingHorizonPlanner`).
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
 
+from lerobot_cape.policy.collision_cost import SphereCollisionCost
 from lerobot_cape.policy.diffusion import (
     DiffusionSchedule,
     EpsModel,
@@ -83,6 +89,165 @@ def prior_seeded_refinement(
     return denoiser(tau_tilde_delta, delta, context, point_cloud)
 
 
+def repeat_cloud(point_cloud: PointCloud, k: int) -> PointCloud:
+    """Each environment's cloud repeated k times (rows b*k .. b*k+k-1)."""
+    return PointCloud(point_cloud.points.repeat_interleave(k, dim=0), point_cloud.mask.repeat_interleave(k, dim=0))
+
+
+def repeat_candidates(context: TaskContext, point_cloud: PointCloud, k: int) -> tuple[TaskContext, PointCloud]:
+    """Each environment's context and cloud repeated k times, for one batched call over its k candidates."""
+    start, goal, history = (x.repeat_interleave(k, dim=0) for x in (context.start, context.goal, context.history))
+    return TaskContext(start=start, goal=goal, history=history), repeat_cloud(point_cloud, k)
+
+
+@dataclass
+class PriorQualityCheck:
+    """Is a plan, from the current state over its next waypoints, still in collision?
+
+    The plan is unnormalised and sampled along its segments (not only at its waypoints: the controller
+    moves along the segments, and a refined plan whose waypoints straddle an obstacle passes through
+    it), and the end-effector geometry of the guidance cost (grown by `margin`, not by the guidance's
+    safety margin) is placed at every sample. The check fires where any sphere still overlaps the cloud
+    within the first `waypoints` segments: a prior that is fine (a clear prefix, or one that
+    guidance keeps at least its safety margin away) does not fire, and a collision further ahead is
+    left to the later refinements, which will see it with a fresher cloud.
+
+    Attributes:
+        cost: the guidance cost, whose spheres (`penetration`) are used.
+        poses_in_world: normalised trajectory (B, N, d) -> world poses (B, N, 9).
+        waypoints: segments checked from waypoint 0 (the current state).
+        points_per_segment: samples per segment (its start included, its end the next one's start).
+        margin: metres added to every sphere's radius for the check.
+    """
+
+    cost: SphereCollisionCost
+    poses_in_world: Callable[[Tensor], Tensor]
+    waypoints: int
+    points_per_segment: int
+    margin: float
+
+    def along_segments(self, tau: Tensor, segments: int) -> Tensor:
+        """World poses (B, segments * points_per_segment + 1, 9) along the first `segments` segments."""
+        poses = self.poses_in_world(tau[:, : segments + 1])
+        return linear_interpolate(poses, segments * self.points_per_segment + 1)
+
+    def prefix_penetration(self, tau: Tensor, point_cloud: PointCloud) -> Tensor:
+        """(B,) the deepest overlap (m) of the spheres with the cloud along the checked prefix."""
+        samples = self.along_segments(tau, min(self.waypoints, tau.shape[1] - 1))
+        return self.cost.penetration(samples, point_cloud, self.margin).amax(dim=(1, 2))
+
+    def fires(self, tau: Tensor, point_cloud: PointCloud) -> Tensor:
+        """(B,) True where the plan's next prefix is still in collision."""
+        return self.prefix_penetration(tau, point_cloud) > 0
+
+    def plan_cost(self, tau: Tensor, point_cloud: PointCloud) -> Tensor:
+        """(B,) overlap (m) summed over samples along the whole plan: the candidates' ranking cost."""
+        samples = self.along_segments(tau, tau.shape[1] - 1)
+        return self.cost.penetration(samples, point_cloud, self.margin).sum(dim=(1, 2))
+
+    def path_length(self, tau: Tensor) -> Tensor:
+        """(B,) length (m) of the plan's polyline of positions."""
+        positions = self.poses_in_world(tau)[..., :3]
+        return torch.linalg.vector_norm(positions[:, 1:] - positions[:, :-1], dim=-1).sum(dim=-1)
+
+    def select(self, candidates: Tensor, point_cloud: PointCloud) -> Tensor:
+        """(B, K, N, d) candidates per environment -> (B, K) their rank: lowest cost, path length breaking ties.
+
+        `point_cloud` is each environment's own (B rows); it is repeated over the K candidates here.
+        """
+        batch, k = candidates.shape[:2]
+        flat = candidates.flatten(0, 1)
+        cost = self.plan_cost(flat, repeat_cloud(point_cloud, k)).view(batch, k)
+        length = self.path_length(flat).view(batch, k)
+        # Costs within a micrometre are a tie (sums of float32 overlaps): the shorter plan wins.
+        tied = cost <= cost.amin(dim=1, keepdim=True) + 1e-6
+        return torch.where(tied, length, torch.inf).argmin(dim=1)
+
+
+def best_of_candidates(candidates: Tensor, check: PriorQualityCheck, point_cloud: PointCloud) -> Tensor:
+    """(B, K, N, d) -> (B, N, d): each environment's lowest-cost candidate, path length breaking ties."""
+    chosen = check.select(candidates, point_cloud)
+    return candidates[torch.arange(len(candidates), device=candidates.device), chosen]
+
+
+def batched_candidates(
+    denoiser: GuidedDenoiser,
+    context: TaskContext,
+    point_cloud: PointCloud,
+    k: int,
+    level: int,
+    horizon: int,
+    tau_prior: Tensor | None = None,
+    m: int = 0,
+    prior_resampling: str = "pad",
+    clamp_goal: bool = True,
+) -> Tensor:
+    """(B, k, N, d) candidates from ONE batched pass of Algorithm 1 over B * k trajectories.
+
+    `level` = T draws fresh plans from Gaussian noise (Algorithm 2, lines 4-6); a lower level re-noises
+    `tau_prior`'s unexecuted rest (after its first m executed waypoints) to that level as the CAPE
+    refinement does (lines 9-12), each candidate with its own noise.
+    """
+    batch = context.start.shape[0]
+    context_k, cloud_k = repeat_candidates(context, point_cloud, k)
+    if level == denoiser.schedule.num_diffusion_steps or tau_prior is None:
+        plans = initial_planning(denoiser, context_k, cloud_k, horizon, clamp_goal=clamp_goal)
+    else:
+        prior_k = tau_prior.repeat_interleave(k, dim=0)
+        plans = prior_seeded_refinement(denoiser, prior_k, m, level, context_k, cloud_k, prior_resampling)
+    return plans.view(batch, k, *plans.shape[1:])
+
+
+@dataclass
+class EscalationLadder:
+    """What to do when the prior-quality check fires: rungs of batched candidates, cheapest first.
+
+    Each rung is one network call over `candidates` trajectories per environment, from noise level
+    `levels[i]` (a re-noised prior below T, fresh plans from noise at T). After a rung, each environment
+    that fired keeps the best of its current plan and the rung's candidates (lowest `plan_cost`, path
+    length breaking ties); the ladder stops as soon as no environment's kept plan fires any more.
+    Environments whose plan passed are left as they are (their rows are computed and discarded: one
+    batched call is cheaper on a CPU than gathering them out).
+    """
+
+    check: PriorQualityCheck
+    levels: tuple[int, ...]
+    candidates: int
+
+    def climb(
+        self,
+        tau: Tensor,
+        denoiser: GuidedDenoiser,
+        context: TaskContext,
+        point_cloud: PointCloud,
+        tau_prior: Tensor | None,
+        m: int,
+        prior_resampling: str,
+        clamp_goal: bool,
+    ) -> tuple[Tensor, int]:
+        """The plan to follow (B, N, d) and how many rungs were climbed (0: the check did not fire).
+
+        `tau_prior` None (a plan from noise, not a CAPE refinement) skips the rungs below T.
+        """
+        fired = self.check.fires(tau, point_cloud)
+        rungs = 0
+        T = denoiser.schedule.num_diffusion_steps
+        for level in self.levels:
+            if not fired.any():
+                break
+            if tau_prior is None and level < T:
+                continue
+            rungs += 1
+            candidates = batched_candidates(
+                denoiser, context, point_cloud, self.candidates, level, tau.shape[1], tau_prior, m,
+                prior_resampling, clamp_goal,
+            )
+            best = best_of_candidates(torch.cat([tau.unsqueeze(1), candidates], dim=1), self.check, point_cloud)
+            tau = torch.where(fired.view(-1, 1, 1), best, tau)
+            fired = self.check.fires(tau, point_cloud)
+        return tau, rungs
+
+
 @dataclass
 class RecedingHorizonPlanner:
     """The plan a rollout follows and when it is replaced, for one of the four methods.
@@ -90,8 +255,15 @@ class RecedingHorizonPlanner:
     Attributes:
         method: "cape", "mpd", "mpd_refine" or "dp_guidance" (see `CapeConfig`).
         tau_0: the current plan (B, N, d) in the normalised space, None before the first plan.
+        plan_candidates: K, plans from noise drawn per environment in one batched call, the best kept
+            (1: the paper's single plan).
+        check: the prior-quality check (None: the paper's planners, which never check).
+        ladder: what runs when the check fires (None with `check` None).
         first_plan_wall_times / refinement_wall_times: seconds per planning call (one batched pass of
-            Algorithm 1 over all environments), first plans and re-plans apart.
+            Algorithm 1 over all environments, check and escalation included), first plans and re-plans
+            apart.
+        first_plan_rungs / refinement_rungs: escalation rungs climbed at each of those calls (0: the
+            check did not fire), recorded only when `check` is set.
     """
 
     method: str
@@ -100,10 +272,15 @@ class RecedingHorizonPlanner:
     m: int
     delta: int
     prior_resampling: str = "interpolate"
+    plan_candidates: int = 1
+    check: PriorQualityCheck | None = None
+    ladder: EscalationLadder | None = None
     tau_0: Tensor | None = None
     next_waypoint: int = 1
     first_plan_wall_times: list[float] = field(default_factory=list)
     refinement_wall_times: list[float] = field(default_factory=list)
+    first_plan_rungs: list[int] = field(default_factory=list)
+    refinement_rungs: list[int] = field(default_factory=list)
 
     @property
     def needs_first_plan(self) -> bool:
@@ -121,19 +298,40 @@ class RecedingHorizonPlanner:
         self.next_waypoint += 1
         return target
 
-    def _first_plan(self, context: TaskContext, point_cloud: PointCloud) -> Tensor:
-        return initial_planning(
-            self.denoiser, context, point_cloud, self.horizon, clamp_goal=self.method != "dp_guidance"
+    def _from_noise(self, context: TaskContext, point_cloud: PointCloud) -> Tensor:
+        clamp_goal = self.method != "dp_guidance"
+        if self.plan_candidates == 1:
+            return initial_planning(self.denoiser, context, point_cloud, self.horizon, clamp_goal=clamp_goal)
+        candidates = batched_candidates(
+            self.denoiser, context, point_cloud, self.plan_candidates, self.denoiser.schedule.num_diffusion_steps,
+            self.horizon, clamp_goal=clamp_goal,
         )
+        return best_of_candidates(candidates, self.check, point_cloud)
+
+    def _escalated(
+        self, tau: Tensor, rungs: list[int], context: TaskContext, point_cloud: PointCloud, tau_prior: Tensor | None
+    ) -> Tensor:
+        if self.ladder is None:
+            return tau
+        tau, climbed = self.ladder.climb(
+            tau, self.denoiser, context, point_cloud, tau_prior, self.m, self.prior_resampling,
+            clamp_goal=self.method != "dp_guidance",
+        )
+        rungs.append(climbed)
+        return tau
+
+    def _first_plan(self, context: TaskContext, point_cloud: PointCloud) -> Tensor:
+        tau = self._from_noise(context, point_cloud)
+        return self._escalated(tau, self.first_plan_rungs, context, point_cloud, tau_prior=None)
 
     def _replan(self, context: TaskContext, point_cloud: PointCloud) -> Tensor:
         if self.method == "cape":
-            return prior_seeded_refinement(
+            tau = prior_seeded_refinement(
                 self.denoiser, self.tau_0, self.m, self.delta, context, point_cloud, self.prior_resampling
             )
-        return initial_planning(
-            self.denoiser, context, point_cloud, self.horizon, clamp_goal=self.method != "dp_guidance"
-        )
+            return self._escalated(tau, self.refinement_rungs, context, point_cloud, tau_prior=self.tau_0)
+        tau = self._from_noise(context, point_cloud)
+        return self._escalated(tau, self.refinement_rungs, context, point_cloud, tau_prior=None)
 
     @staticmethod
     def _timed(record: list[float], plan, context: TaskContext, point_cloud: PointCloud) -> Tensor:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
 from lerobot.processor import (
@@ -17,6 +18,7 @@ from lerobot.processor import (
     RenameObservationsProcessorStep,
     UnnormalizerProcessorStep,
 )
+from lerobot.processor.converters import to_tensor
 from lerobot.processor.factory import make_policy_processor_pipelines
 
 from lerobot_cape.constants import ACTION, OBS_GOAL, OBS_POINT_CLOUD, OBS_POINT_CLOUD_MASK, OBS_STATE
@@ -34,6 +36,32 @@ def shared_pose_stats(dataset_stats: dict[str, dict[str, Any]] | None) -> dict[s
     if ACTION not in dataset_stats:
         raise ValueError(f"dataset_stats: expected statistics for {ACTION!r}, got keys {sorted(dataset_stats)}")
     return {key: dict(dataset_stats[ACTION]) for key in (OBS_STATE, OBS_GOAL, ACTION)}
+
+
+@dataclass
+class ObservationToTensorStep(ObservationProcessorStep):
+    """Turns numpy arrays (and lists) of the state, goal, point cloud and mask into float32 tensors, as a
+    user's own loop passes an env's observations; LeRobot's batch step would fail on them with an
+    AttributeError. Not registered, like PoseWidthCheckStep below."""
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        converted = dict(observation)
+        for key in (OBS_STATE, OBS_GOAL, OBS_POINT_CLOUD, OBS_POINT_CLOUD_MASK):
+            value = observation.get(key)
+            if value is None or isinstance(value, torch.Tensor):
+                continue
+            try:
+                converted[key] = to_tensor(np.asarray(value))
+            except (TypeError, ValueError) as error:
+                raise ValueError(
+                    f"{key}: expected a numeric tensor or numpy array, got {type(value).__name__} ({error})"
+                ) from error
+        return converted
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        return features
 
 
 # Not in LeRobot's step registry on purpose: the pipeline then records the class path, which
@@ -89,7 +117,7 @@ def make_cape_pre_post_processors(
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
-    """Rename -> pose width check -> batch (state; goal, cloud, mask) -> device -> normalise (poses only); unnormalise (action) -> cpu.
+    """Rename -> numpy to tensor -> pose width check -> batch (state; goal, cloud, mask) -> device -> normalise (poses only); unnormalise (action) -> cpu.
 
     Only the three 9-D poses are normalised (min-max with the action statistics); the point cloud and its
     mask pass through in metres whatever feature type the environment gives them.
@@ -100,6 +128,7 @@ def make_cape_pre_post_processors(
     return make_policy_processor_pipelines(
         input_steps=[
             RenameObservationsProcessorStep(rename_map={}),
+            ObservationToTensorStep(),
             PoseWidthCheckStep(pose_dim=config.pose_dim),
             AddBatchDimensionProcessorStep(),
             AddCapeBatchDimensionStep(),

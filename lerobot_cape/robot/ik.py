@@ -4,11 +4,13 @@ API
 ---
 ``IKResult``: ``q`` (7,) joint angles (rad), ``position_error`` (m), ``rotation_error`` (rad),
 ``reached`` (both errors within the tolerances).
-``TcpTargetTracker(model=None, iterations=10, control_period=0.1, ..., nominal_q=HOME_QPOS)``: per control step,
-``track(q_current, target_pose) -> IKResult`` gives the joint position target for one absolute
-9-D TCP target; a few IK iterations from the current configuration, the joint step clipped to the
-Panda's velocity limits over one control period. Never raises on an unreachable target: it
-returns the best effort with `reached=False` and the residuals.
+``TcpTargetTracker(model=None, iterations=10, control_period=0.1, timestep=0.002, ..., nominal_q=HOME_QPOS)``:
+per control step, ``track(q_current, target_pose, joint_velocity=None) -> TrackedStep`` turns one
+absolute 9-D TCP target into servo targets, one per physics step: a few IK iterations from the
+current configuration give the setpoint, and `JointRateLimiter` ramps the servo targets towards it
+within Franka's velocity and acceleration limits (`panda_model.VELOCITY_LIMIT`, `ACCELERATION_LIMIT`).
+``reset(q)`` starts the ramp at rest (each episode). Never raises on an unreachable target:
+the IK's best effort has `reached=False` and the residuals.
 ``solve_ik(target_pose, seed_q, model=None, ...) -> IKResult``: IK to convergence from a seed
 (used to turn sampled start/goal poses into joint configurations). Collisions are not considered:
 check the result with `PandaKinematics.is_valid`.
@@ -25,12 +27,24 @@ import mink
 import mujoco
 import numpy as np
 
-from lerobot_cape.robot.panda_model import HOME_QPOS, JOINT_LOWER, JOINT_UPPER, arm_qpos_indices, load_panda_scene
+from lerobot_cape.robot.panda_model import (
+    ACCELERATION_LIMIT,
+    HOME_QPOS,
+    JOINT_LOWER,
+    JOINT_UPPER,
+    SERVO_TIME_CONSTANT,
+    VELOCITY_LIMIT,
+    arm_qpos_indices,
+    load_panda_scene,
+)
 from lerobot_cape.rotations import matrix_to_rot6d, rot6d_to_matrix, rotation_angle_between
 
-# Franka's joint velocity limits (rad/s).
-MAX_JOINT_VELOCITY = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
-POSITION_TOLERANCE = 1e-3
+# m: the tracker's IK stops within this of the target. At 1 mm, replayed demonstrations strayed up to
+# 0.96 mm from their path; at 0.5 mm, up to 0.96 mm on one of five and 0.5 mm or less on the rest.
+POSITION_TOLERANCE = 5e-4
+# Targets are pulled to within this distance of the base (the world origin) before the QP: the Panda
+# reaches 0.855 m, and daqp finds no solution for a target 1e30 m away (measured; 1e6 m still solves).
+MAX_TARGET_DISTANCE = 2.0  # m
 ROTATION_TOLERANCE = np.deg2rad(0.5)
 
 
@@ -99,14 +113,73 @@ class _MinkIK:
         return IKResult(q, errors[0], errors[1], bool(reached))
 
 
+@dataclass(frozen=True)
+class TrackedStep:
+    """One control period of tracking: the IK solution and the servo targets that move towards it.
+
+    `ik.reached` says only whether IK reaches the target. Whether the servo targets get to the IK
+    solution within the period is separate: `velocity_limited` / `acceleration_limited` are set when
+    Franka's velocity or acceleration limit made `JointRateLimiter` shorten the period's motion.
+    """
+
+    ik: IKResult
+    controls: np.ndarray  # (n, 7) joint servo target for each physics step of the period, rad
+    velocity_limited: bool
+    acceleration_limited: bool
+
+
+def _scale_into(vector: np.ndarray, limits: np.ndarray) -> float:
+    """Largest factor in (0, 1] that brings every |vector_i| within limits_i."""
+    peak = float(np.max(np.abs(vector) / limits))
+    return 1.0 if peak <= 1.0 else 1.0 / peak
+
+
+class JointRateLimiter:
+    """Servo targets that ramp towards each setpoint within Franka's velocity and acceleration limits.
+
+    Each control period the servo target moves at a constant rate towards the setpoint, arriving at
+    the period's end. The position servos (kv/kp = SERVO_TIME_CONSTANT) follow a ramp like a
+    first-order lag, so the joint accelerates by (rate - joint velocity) / SERVO_TIME_CONSTANT: the
+    rate is scaled down, all joints by one factor so the TCP keeps its path, until it is within the
+    velocity limits and this acceleration within the acceleration limits. A held step target
+    instead (what the arm got before) asked for unbounded acceleration at every step.
+    Jerk is not limited: a rate change is smoothed by the servo and the link inertias only.
+    """
+
+    def __init__(self, control_period: float, timestep: float):
+        self.substeps = int(round(control_period / timestep))
+        self.control_period = self.substeps * timestep
+        self._fractions = np.arange(1, self.substeps + 1)[:, None] / self.substeps
+        self.control = self.rate = None
+
+    def reset(self, q: np.ndarray) -> None:
+        self.control = np.asarray(q, dtype=np.float64).copy()
+        self.rate = np.zeros(7)
+
+    def advance(self, setpoint: np.ndarray, joint_velocity: np.ndarray | None = None):
+        """(servo targets (n, 7), velocity limit shortened the motion, acceleration limit did)."""
+        velocity = self.rate if joint_velocity is None else np.asarray(joint_velocity, dtype=np.float64)
+        wanted = (np.asarray(setpoint, dtype=np.float64) - self.control) / self.control_period
+        velocity_scale = _scale_into(wanted, VELOCITY_LIMIT)
+        rate = wanted * velocity_scale
+        acceleration_scale = _scale_into(rate - velocity, ACCELERATION_LIMIT * SERVO_TIME_CONSTANT)
+        rate = velocity + (rate - velocity) * acceleration_scale
+        rate = rate * _scale_into(rate, VELOCITY_LIMIT)
+        ramp = self.control + self._fractions * (rate * self.control_period)
+        controls = np.clip(ramp, JOINT_LOWER, JOINT_UPPER)
+        self.control, self.rate = controls[-1].copy(), rate
+        return controls, velocity_scale < 1.0, acceleration_scale < 1.0
+
+
 class TcpTargetTracker:
-    """Joint position targets that track absolute TCP targets, one call per control step."""
+    """Servo targets that track absolute TCP targets within Franka's limits, one call per control step."""
 
     def __init__(
         self,
         model: mujoco.MjModel | None = None,
         iterations: int = 10,
         control_period: float = 0.1,
+        timestep: float = 0.002,
         position_cost: float = 1.0,
         orientation_cost: float = 0.5,
         posture_cost: float = 1e-4,
@@ -118,21 +191,28 @@ class TcpTargetTracker:
         # A weak pull towards a nominal posture keeps the redundant elbow from drifting over long
         # rollouts; its cost is small enough that the TCP bias stays well below a millimetre.
         self.nominal_q = np.asarray(nominal_q, dtype=np.float64)
-        self.max_joint_step = MAX_JOINT_VELOCITY * control_period
+        self.limiter = JointRateLimiter(control_period, timestep)
 
-    def track(self, q_current: np.ndarray, target_pose: np.ndarray) -> IKResult:
-        target_pose = _check_pose(target_pose)
+    def reset(self, q: np.ndarray) -> None:
+        """Start the joint reference at rest at `q` (a new episode, or the arm moved by other means)."""
+        self.limiter.reset(q)
+
+    def track(
+        self, q_current: np.ndarray, target_pose: np.ndarray, joint_velocity: np.ndarray | None = None
+    ) -> TrackedStep:
+        """Servo targets for the next control period; `joint_velocity` (rad/s) is the arm's now, if known."""
+        target_pose = _check_pose(target_pose).copy()
+        distance = np.linalg.norm(target_pose[:3])
+        if distance > MAX_TARGET_DISTANCE:
+            target_pose[:3] *= MAX_TARGET_DISTANCE / distance
         q_current = np.asarray(q_current, dtype=np.float64)
+        if self.limiter.control is None:
+            self.reset(q_current)
         result = self._ik._iterate(
             target_pose, q_current, self.nominal_q, self.iterations, POSITION_TOLERANCE, ROTATION_TOLERANCE
         )
-        q = q_current + np.clip(result.q - q_current, -self.max_joint_step, self.max_joint_step)
-        if np.array_equal(q, result.q):
-            return result
-        # The clipped step no longer reaches the IK solution: report the error of what is commanded.
-        self._ik.configuration.update(q)
-        position_error, rotation_error = self._ik._errors(target_pose)
-        return IKResult(q, position_error, rotation_error, False)
+        controls, velocity_limited, acceleration_limited = self.limiter.advance(result.q, joint_velocity)
+        return TrackedStep(result, controls, velocity_limited, acceleration_limited)
 
 
 _SOLVERS: dict[int, _MinkIK] = {}

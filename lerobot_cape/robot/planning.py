@@ -3,7 +3,7 @@
 API
 ---
 ``JointSpacePlanner(is_valid, planner="RRT", resolution=0.001, max_step=0.005, simplify=True,
-max_validity_checks=200_000)``
+max_validity_checks=200_000, max_time_s=None)``
 - ``plan(q_start, q_goal, seed) -> (K, 7) | None``: a collision-free joint path from start to goal,
   densely interpolated (no two consecutive configurations more than `max_step` rad apart in any
   joint) and re-checked state by state with `is_valid`; None when the planner found no path within
@@ -22,16 +22,18 @@ Choices
 - Reproducibility: OMPL's RNGs draw their seeds from one global generator; `plan` re-seeds it and
   builds a fresh planner and simplifier per query, and the budget is counted in validity checks
   rather than seconds, so the same seed gives the same path on any machine.
+- `max_time_s`: an optional wall-clock limit per query on top of the check budget, for planners
+  that must answer in time during an episode (the classical baselines); a query it cuts short
+  depends on the machine's speed, one that finishes within it does not.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 
 import numpy as np
-from ompl import base as ob
-from ompl import geometric as og
-from ompl import util as ou
+from ompl import base as ob, geometric as og, util as ou
 
 from lerobot_cape.robot.panda_model import JOINT_LOWER, JOINT_UPPER
 
@@ -53,7 +55,7 @@ def _seed_ompl(seed: int) -> None:
 def densify(path: np.ndarray, max_step: float) -> np.ndarray:
     path = np.asarray(path, dtype=np.float64)
     pieces = [path[:1]]
-    for a, b in zip(path[:-1], path[1:]):
+    for a, b in zip(path[:-1], path[1:], strict=False):
         n = max(1, int(np.ceil(np.max(np.abs(b - a)) / max_step)))
         pieces.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
     return np.concatenate(pieces)
@@ -73,6 +75,7 @@ class JointSpacePlanner:
         simplify: bool = True,
         max_validity_checks: int = 200_000,
         goal_bias: float = 0.05,
+        max_time_s: float | None = None,
     ):
         if planner not in PLANNERS:
             raise ValueError(f"planner: expected one of {sorted(PLANNERS)}, got {planner!r}")
@@ -84,6 +87,9 @@ class JointSpacePlanner:
         self.simplify = simplify
         self.max_validity_checks = max_validity_checks
         self.goal_bias = goal_bias
+        if max_time_s is not None and not max_time_s > 0:
+            raise ValueError(f"max_time_s: expected a positive number of seconds or None, got {max_time_s}")
+        self.max_time_s = max_time_s
         self.space = ob.RealVectorStateSpace(7)
         bounds = ob.RealVectorBounds(7)
         for i in range(7):
@@ -119,7 +125,11 @@ class JointSpacePlanner:
         planner.setProblemDefinition(problem)
         planner.setup()
         self.validity_checks = 0
-        budget = ob.PlannerTerminationCondition(lambda: self.validity_checks > self.max_validity_checks)
+        deadline = None if self.max_time_s is None else time.perf_counter() + self.max_time_s
+        budget = ob.PlannerTerminationCondition(
+            lambda: self.validity_checks > self.max_validity_checks
+            or (deadline is not None and time.perf_counter() > deadline)
+        )
         planner.solve(budget)
         if not problem.hasExactSolution():
             return None

@@ -47,7 +47,7 @@ def test_dataset_loads_back_with_lerobot_with_the_policy_features(dataset, num_t
 
 
 def test_each_episode_starts_at_its_start_and_ends_at_its_goal(episodes, demonstrations):
-    for episode, demonstration in zip(episodes, demonstrations):
+    for episode, demonstration in zip(episodes, demonstrations, strict=False):
         state, goal, action = episode[OBS_STATE], episode[OBS_GOAL], episode[ACTION]
         task = demonstration.task
         assert np.linalg.norm(state[0, :3] - task.start_pose[:3]) < 1e-3
@@ -71,7 +71,7 @@ def test_waypoints_are_spaced_along_the_tcp_path_and_episodes_are_short_enough(e
 def test_every_waypoint_respects_the_workspace_and_is_clear_of_the_table(episodes, demonstrations):
     kinematics = PandaKinematics()
     table = set(table_geom_ids(kinematics.model))
-    for episode, demonstration in zip(episodes, demonstrations):
+    for episode, demonstration in zip(episodes, demonstrations, strict=False):
         heights = episode[OBS_STATE][:, 2]
         assert np.all(heights >= MIN_TCP_HEIGHT - 1e-6) and np.all(heights <= MAX_TCP_HEIGHT + 1e-6)
         np.testing.assert_allclose(

@@ -7,7 +7,13 @@ from gymnasium.utils.env_checker import check_env
 
 import lerobot_cape.envs  # noqa: F401  (registers the gym ids)
 from lerobot_cape.envs import gym_id
-from lerobot_cape.envs.metrics import outcome_rates, read_metrics
+from lerobot_cape.envs.metrics import (
+    RecordEpisodeMetrics,
+    outcome_rates,
+    path_length,
+    read_metrics,
+    turning_angle,
+)
 from lerobot_cape.envs.panda_clutter_env import PandaClutterEnv
 from lerobot_cape.envs.scenes import REGIMES, SCENE_NAMES
 from lerobot_cape.rotations import rotation_angle_between
@@ -58,7 +64,7 @@ def test_observation_has_the_contract_keys_shapes_and_the_goal_of_the_layout():
 
 
 def test_straight_motion_into_the_concept_wall_is_a_collision_and_ends_the_episode(tmp_path):
-    env = PandaClutterEnv("concept", "full", metrics_path=tmp_path / "m.jsonl")
+    env = RecordEpisodeMetrics(PandaClutterEnv("concept", "full"), tmp_path / "m.jsonl")
     observation, _ = env.reset(seed=0)
     info, reward, terminated = _straight_line_to_goal(env, observation)
     assert terminated and reward == 0.0
@@ -70,9 +76,10 @@ def test_straight_motion_into_the_concept_wall_is_a_collision_and_ends_the_episo
 
 
 def test_planned_collision_free_motion_reaches_the_goal_without_collision(tmp_path, planned_tcp_waypoints):
-    env = PandaClutterEnv("easy", "full", metrics_path=tmp_path / "m.jsonl")
+    env = RecordEpisodeMetrics(PandaClutterEnv("easy", "full"), tmp_path / "m.jsonl")
     env.reset(seed=0)
-    for waypoint in list(planned_tcp_waypoints(env.layout, 0)) + [np.asarray(env.layout.goal_pose)] * 10:
+    layout = env.unwrapped.layout
+    for waypoint in list(planned_tcp_waypoints(layout, 0)) + [np.asarray(layout.goal_pose)] * 10:
         observation, reward, terminated, truncated, info = env.step(waypoint)
         if terminated or truncated:
             break
@@ -81,6 +88,10 @@ def test_planned_collision_free_motion_reaches_the_goal_without_collision(tmp_pa
     (record,) = read_metrics(tmp_path / "m.jsonl")
     assert record["outcome"] == "success" and record["path_length"] > 0.3
     assert record["ik_unreachable_steps"] == 0
+    # The record measures the executed TCP path it keeps, and the last step's info carries it.
+    assert len(env.tcp_path) == record["steps"] + 1 and info["episode_metrics"] == record
+    assert record["path_length"] == path_length(env.tcp_path)
+    assert record["turning_angle"] == turning_angle(env.tcp_path)
     env.close()
 
 
@@ -98,7 +109,7 @@ def test_ik_tracks_a_reachable_target_within_2_mm_and_0_01_rad_after_one_second(
 
 
 def test_unreachable_target_is_tracked_best_effort_and_counted(tmp_path):
-    env = PandaClutterEnv("concept", "full", max_episode_steps=4, metrics_path=tmp_path / "m.jsonl")
+    env = RecordEpisodeMetrics(PandaClutterEnv("concept", "full", max_episode_steps=4), tmp_path / "m.jsonl")
     observation, _ = env.reset(seed=0)
     target = observation["agent_pos"].astype(np.float64)
     target[:3] = [2.5, 0.0, 0.4]  # beyond the arm's reach
@@ -132,7 +143,7 @@ def test_bad_actions_raise_value_errors_naming_the_action(bad, message):
 
 def test_metrics_file_gets_one_line_per_episode_with_every_field_and_rates_sum_to_one(tmp_path):
     path = tmp_path / "metrics.jsonl"
-    env = PandaClutterEnv("concept", "full", max_episode_steps=2, metrics_path=path)
+    env = RecordEpisodeMetrics(PandaClutterEnv("concept", "full", max_episode_steps=2), path)
     for seed in (0, 1):
         observation, _ = env.reset(seed=seed)
         for _ in range(2):
@@ -144,7 +155,8 @@ def test_metrics_file_gets_one_line_per_episode_with_every_field_and_rates_sum_t
     assert [r["seed"] for r in records] == [0, 1, 2]
     assert set(records[0]) == {
         "scene", "regime", "layout", "initial_pose", "seed", "outcome", "steps", "path_length",
-        "min_clearance", "hand_collision", "ik_unreachable_steps",
+        "turning_angle", "mean_squared_jerk", "min_clearance", "hand_collision", "ik_unreachable_steps",
+        "torque_limited_steps", "velocity_limited_steps", "acceleration_limited_steps",
     }
     assert [r["steps"] for r in records] == [2, 2, 1]
     assert all(r["outcome"] == "not_completed" for r in records)

@@ -13,7 +13,14 @@ from lerobot.envs.factory import make_env, make_env_config
 from lerobot.envs.utils import NEW_ROLLOUT_OPTION, env_to_policy_features, preprocess_observation
 
 import lerobot_cape  # noqa: F401  (registers `panda_clutter` and `cape`)
-from lerobot_cape.constants import ACTION, OBS_GOAL, OBS_POINT_CLOUD, OBS_POINT_CLOUD_MASK, OBS_STATE, POSE_DIM
+from lerobot_cape.constants import (
+    ACTION,
+    OBS_GOAL,
+    OBS_POINT_CLOUD,
+    OBS_POINT_CLOUD_MASK,
+    OBS_STATE,
+    POSE_DIM,
+)
 from lerobot_cape.envs.metrics import read_metrics
 
 

@@ -92,7 +92,8 @@ def test_depth_back_projection_agrees_with_mujoco_ray_casts():
     camera = WristDepthCamera(model, 48, 64, max_depth=3.0)
     points = camera.world_points(data)
     camera.close()
-    assert len(points) > 50
+    # One point per 1 cm voxel (the perception path's downsampling): 24 on this 48 x 64 view.
+    assert len(points) > 20
     cam = model.camera(WRIST_CAMERA).id
     origin = data.cam_xpos[cam]
     groups = np.zeros(6, dtype=np.uint8)

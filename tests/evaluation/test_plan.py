@@ -101,3 +101,14 @@ def test_an_auto_figure_waits_for_the_table_and_then_records_both_methods_plans(
     jobs = figure_jobs(config, 9)
     assert {j.method for j in jobs} == {"CAPE", "MPD"}
     assert all(j.episodes == (9,) and j.record_plans and j.settings["guidance_scale"] == 0.05 for j in jobs)
+
+
+def test_extended_rows_use_the_limited_regime_geometry_on_wrist_cells_and_the_paper_row_never_does():
+    config = {"table": {"episodes": 2, "tasks": ["medium_full", "medium_wrist"]}}
+    settings = {(j.method, j.task): j.settings for j in plan_jobs(config)}
+    for method in ("CAPE", "MPD+Refine"):
+        assert settings[(method, "medium_full")]["collision_geometry"] == "hand_wrist"
+        assert settings[(method, "medium_wrist")]["collision_geometry"] == "hand_wrist_sphere"
+        assert settings[(method, "medium_wrist")]["safety_margin"] == 0.06
+    for task in ("medium_full", "medium_wrist"):
+        assert settings[("CAPE (paper)", task)] == METHODS["CAPE (paper)"]

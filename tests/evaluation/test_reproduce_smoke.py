@@ -50,6 +50,20 @@ def test_every_method_ran_the_same_episodes_and_each_is_accounted_for(smoke_resu
     assert all(r["inference"] == config["inference"] for r in lines)  # the shared settings were run
 
 
+def test_both_ompl_rows_run_the_table_with_plan_times_and_every_method_reports_path_quality(smoke_results):
+    results = json.loads((smoke_results / "results.json").read_text())
+    for method in ("OMPL (true geometry)", "OMPL (observed cloud)"):
+        cell = results["table_one"][method]["cells"]["concept_full"]
+        assert cell["SR"] + cell["CR"] + cell["NCR"] == pytest.approx(1.0)
+        assert results["table_one"][method]["timing"]["first_plan_ms"] > 0  # one plan per episode at least
+    lines = [json.loads(line) for path in (smoke_results / "episodes").glob("table-*.jsonl")
+             for line in path.read_text().splitlines()]
+    assert all(r["path_length"] >= 0 and r["turning_angle"] >= 0 and r["mean_squared_jerk"] >= 0 for r in lines)
+    markdown = (smoke_results / "results.md").read_text()
+    assert "## Trajectory quality" in markdown and "## Planning time" in markdown
+    assert "| OMPL (observed cloud) |" in markdown
+
+
 def test_refining_methods_report_a_refinement_frequency_and_mpd_does_not(smoke_results):
     table = json.loads((smoke_results / "results.json").read_text())["table_one"]
     assert table["MPD"]["hz"] is None

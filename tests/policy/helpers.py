@@ -66,10 +66,10 @@ def write_dataset(root, episodes: int, max_frames: int, seed: int = 0) -> LeRobo
     return dataset
 
 
-TINY_NETWORK = dict(
-    horizon=16, history_length=4, max_demonstration_length=24, unet_base_dim=8, unet_dim_mults=(1, 2),
-    context_dim=16, attention_heads=2, time_embed_dim=16, num_diffusion_steps=10, chi=5, delta=2, m=2,
-)
+TINY_NETWORK = {
+    "horizon": 16, "history_length": 4, "max_demonstration_length": 24, "unet_base_dim": 8, "unet_dim_mults": (1, 2),
+    "context_dim": 16, "attention_heads": 2, "time_embed_dim": 16, "num_diffusion_steps": 10, "chi": 5, "delta": 2, "m": 2,
+}
 
 
 def tiny_config(**overrides) -> CapeConfig:

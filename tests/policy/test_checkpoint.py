@@ -66,3 +66,13 @@ def test_the_model_card_names_the_planner_settings(make_policy):
                  "| collision sphere radius | 0.08 m |", "| safety margin | 0.06 m |"):
         assert line in card
     assert "local/cape_tiny" in card and "lerobot" in card
+
+
+def test_the_model_card_says_which_guidance_convention_and_prior_check_are_active(make_policy):
+    paper = str(make_policy().generate_model_card("local/cape_tiny", "cape", None, ["cape"]))
+    assert "Guidance convention: normalized" in paper and "| prior-quality check | off" in paper
+    extended = make_policy(guidance_space="metric", guidance_scale=0.05, collision_geometry="hand", prior_check=True)
+    card = str(extended.generate_model_card("local/cape_tiny", "cape", None, ["cape"]))
+    assert "Guidance convention: metric: each guided step moves a waypoint by -0.05 * grad_p L metres" in card
+    assert "| collision geometry | `hand` |" in card
+    assert "escalation: re-noise to delta 6, then fresh plans from noise, 4 candidates per rung" in card

@@ -23,7 +23,7 @@ def test_warmup_steps_select_cosine_annealing_to_zero():
         optimizer.step()
         scheduler.step()
     assert rates[0] == 0.0 and rates[1] == pytest.approx(5e-4) and rates[2] == pytest.approx(1e-3)
-    assert all(a >= b for a, b in zip(rates[2:], rates[3:]))
+    assert all(a >= b for a, b in zip(rates[2:], rates[3:], strict=False))
     assert optimizer.param_groups[0]["lr"] == pytest.approx(0.0)
 
 

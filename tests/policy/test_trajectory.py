@@ -59,7 +59,7 @@ def test_extra_start_points_come_from_later_along_the_same_demonstration_with_th
     expected_first = build_training_trajectory(history[:, -1], actions, is_pad, horizon=12)
     torch.testing.assert_close(tau[:1], expected_first)
     assert len(set(start[:, 0].tolist())) > 3  # other starts were drawn along the rest
-    for s, h, t in zip(start[:, 0], shifted[:, :, 0], tau[:, :, 0]):
+    for s, h, t in zip(start[:, 0], shifted[:, :, 0], tau[:, :, 0], strict=False):
         assert 2.0 <= s <= 9.0
         torch.testing.assert_close(h, s + torch.tensor([-2.0, -1.0, 0.0]))  # its own history
         assert t[0] == s and t[-1] == 9.0  # from the new start to the goal

@@ -3,7 +3,7 @@ import numpy as np
 
 from lerobot_cape.robot.ik import TcpTargetTracker, solve_ik
 from lerobot_cape.robot.kinematics import PandaKinematics
-from lerobot_cape.robot.panda_model import JOINT_LOWER, JOINT_UPPER, load_panda_scene
+from lerobot_cape.robot.panda_model import JOINT_LOWER, JOINT_UPPER, VELOCITY_LIMIT, load_panda_scene
 from lerobot_cape.robot.tasks import sample_tcp_pose, seed_configuration
 from lerobot_cape.rotations import pose_from_position_matrix, rotation_angle_between
 
@@ -31,10 +31,10 @@ def test_tracker_drives_the_simulated_arm_to_a_reachable_target_within_5mm_and_2
     target = start.copy()
     target[:3] += [0.1, -0.1, -0.05]
     tracker = TcpTargetTracker()
-    substeps = round(CONTROL_PERIOD / model.opt.timestep)
     for _ in range(20):
-        data.ctrl[:] = tracker.track(data.qpos.copy(), target).q
-        mujoco.mj_step(model, data, nstep=substeps)
+        for control in tracker.track(data.qpos.copy(), target, data.qvel.copy()).controls:
+            data.ctrl[:] = control
+            mujoco.mj_step(model, data)
     tcp = PandaKinematics().fk(data.qpos.copy())
     assert np.linalg.norm(tcp[:3] - target[:3]) < 5e-3
     assert np.rad2deg(rotation_angle_between(tcp[3:], target[3:])) < 2.0
@@ -44,7 +44,10 @@ def test_tracker_returns_a_best_effort_within_limits_for_an_unreachable_target()
     tracker = TcpTargetTracker()
     q = seed_configuration(sample_tcp_pose(np.random.default_rng(1), (0.1, 0.25)))
     far_away = pose_from_position_matrix(np.array([2.0, 0.0, 1.0]), np.eye(3))
-    result = tracker.track(q, far_away)
-    assert not result.reached and result.position_error > 1.0
-    assert np.all(np.isfinite(result.q)) and np.all(result.q >= JOINT_LOWER) and np.all(result.q <= JOINT_UPPER)
-    assert np.all(np.abs(result.q - q) <= tracker.max_joint_step + 1e-12)
+    step = tracker.track(q, far_away)
+    assert not step.ik.reached and step.ik.position_error > 1.0
+    assert np.all(np.isfinite(step.controls))
+    assert np.all(step.controls >= JOINT_LOWER) and np.all(step.controls <= JOINT_UPPER)
+    rates = np.diff(np.vstack([q, step.controls]), axis=0) / CONTROL_PERIOD * (len(step.controls))
+    assert np.all(np.abs(rates) <= VELOCITY_LIMIT + 1e-9)
+    assert step.velocity_limited or step.acceleration_limited

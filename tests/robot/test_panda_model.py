@@ -1,11 +1,22 @@
+import importlib.util
+from pathlib import Path
+
 import mujoco
 import numpy as np
 import pytest
+from scipy.spatial import ConvexHull
 
+import lerobot_cape
+from lerobot_cape.envs.contacts import ContactMonitor
+from lerobot_cape.robot.ik import JointRateLimiter
+from lerobot_cape.robot.kinematics import PandaKinematics
 from lerobot_cape.robot.panda_model import (
     HOME_QPOS,
     JOINT_LOWER,
     JOINT_UPPER,
+    LINK_MESHES,
+    TORQUE_LIMIT,
+    franka_mesh_dir,
     hand_geom_ids,
     load_panda_scene,
     obstacle_geom_ids,
@@ -70,15 +81,88 @@ def test_ready_pose_puts_the_tcp_in_front_of_the_robot_pointing_down(model):
     np.testing.assert_allclose(data.site("tcp").xmat.reshape(3, 3)[:, 2], [0, 0, -1], atol=1e-9)
 
 
-def test_each_link_has_several_collision_primitives_and_helpers_partition_them(model):
+def test_each_link_collides_with_one_franka_hull_and_renders_a_non_colliding_visual_mesh(model):
     robot, hand, table = set(robot_geom_ids(model)), set(hand_geom_ids(model)), set(table_geom_ids(model))
     assert hand < robot and not robot & table and len(table) == 1
-    for i in range(1, 8):
-        body = model.body(f"robot_link{i}").id
-        assert sum(model.geom_bodyid[g] == body for g in robot) >= 2
-    assert all(model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0
-               for g in range(model.ngeom) if model.geom(g).name.startswith("vis_"))
+    bodies = [f"robot_link{i}" for i in range(8)] + ["hand", "hand_left_finger", "hand_right_finger"]
+    for body in bodies:
+        geoms = [g for g in robot if model.geom_bodyid[g] == model.body(body).id]
+        assert len(geoms) == 1 and model.geom_type[geoms[0]] == mujoco.mjtGeom.mjGEOM_MESH
+    visual = [g for g in range(model.ngeom) if model.geom(g).name.startswith("vis_")]
+    assert len(visual) == len(bodies)
+    assert all(model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0 for g in visual)
     assert len(obstacle_geom_ids(model)) == 0
+
+
+def _hull(model, data, geom_name):
+    geom = model.geom(geom_name).id
+    mesh = model.geom_dataid[geom]
+    start = model.mesh_vertadr[mesh]
+    vertices = model.mesh_vert[start : start + model.mesh_vertnum[mesh]]
+    return ConvexHull(vertices @ data.geom_xmat[geom].reshape(3, 3).T + data.geom_xpos[geom])
+
+
+def _inside(hull, points, depth=0.0):
+    """Which points lie inside the convex hull, at least `depth` m from its surface."""
+    return np.all(points @ hull.equations[:, :3].T + hull.equations[:, 3] <= -depth, axis=1)
+
+
+def test_every_joint_axis_runs_through_the_hulls_of_both_links_it_connects(model):
+    """The meshes sit in the DH frames: each joint's axis (from the DH chain) runs at least 5 mm deep
+    through the parent's and the child's hull, and the two stretches meet there (they overlap
+    inside a shared housing, or end less than 15 mm apart where two flat faces touch)."""
+    data = mujoco.MjData(model)
+    bodies = [f"robot_link{i}" for i in range(8)] + ["hand"]
+    along = np.linspace(-0.3, 0.3, 601)
+    for q in [HOME_QPOS, np.random.default_rng(0).uniform(JOINT_LOWER, JOINT_UPPER)]:
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        frames = dh_frames(q)
+        for j in range(1, 9):  # joints 1-7, then the flange between link 7 and the hand
+            frame = frames[j - 1]
+            axis_points = frame[:3, 3] + along[:, None] * frame[:3, 2]
+            stretches = []
+            for body in (bodies[j - 1], bodies[j]):
+                inside = _inside(_hull(model, data, f"{body}_c0"), axis_points, depth=0.005)
+                assert inside.any(), f"joint {j}: the axis misses {body}"
+                stretches.append((along[inside].min(), along[inside].max()))
+            (parent_low, parent_high), (child_low, child_high) = stretches
+            gap = max(child_low - parent_high, parent_low - child_high)
+            assert gap < 0.015, f"joint {j}: {bodies[j - 1]} and {bodies[j]} {gap:.3f} m apart on the axis"
+
+
+def test_the_tcp_lies_between_the_finger_hulls(model):
+    data = mujoco.MjData(model)
+    data.qpos[:] = HOME_QPOS
+    mujoco.mj_kinematics(model, data)
+    tcp, hand_y = data.site("tcp").xpos, data.site("tcp").xmat.reshape(3, 3)[:, 1]
+    assert _inside(_hull(model, data, "hand_left_finger_c0"), (tcp + 0.05 * hand_y)[None], depth=0.005)[0]
+    assert _inside(_hull(model, data, "hand_right_finger_c0"), (tcp - 0.05 * hand_y)[None], depth=0.005)[0]
+    assert not _inside(_hull(model, data, "hand_left_finger_c0"), tcp[None])[0]
+
+
+def test_a_box_at_the_back_of_the_real_hand_is_a_hand_collision():
+    """A 2 cm box 3.5 mm into the hand's hull in the ready pose. The DH-fitted capsules this model
+    had before kept 22 mm from the same box (measured with `mj_geomDistance` on that model)."""
+    box = '<geom name="obstacle_0" type="box" size="0.01 0.01 0.01" pos="0.30727 0.08599 0.62264"/>'
+    scene = load_panda_scene(extra_worldbody=box)
+    data = mujoco.MjData(scene)
+    data.qpos[:] = HOME_QPOS
+    mujoco.mj_forward(scene, data)
+    depth, hand = ContactMonitor(scene).robot_obstacle_contact(data)
+    assert depth < -0.002 and hand
+    assert not PandaKinematics(scene).is_valid(HOME_QPOS)
+
+
+def test_the_meshes_come_from_the_installed_gymnasium_robotics_package():
+    spec = importlib.util.find_spec("gymnasium_robotics")
+    package = Path(spec.submodule_search_locations[0]).resolve()
+    folder = franka_mesh_dir().resolve()
+    source = Path(lerobot_cape.__file__).resolve().parent
+    assert folder.is_relative_to(package) and not any(source.rglob("*.stl"))
+    rendered = load_panda_scene(visual_meshes=True)
+    assert rendered.nmesh == 2 * len(set(LINK_MESHES.values()))
+    assert rendered.nmeshvert > 10 * load_panda_scene().nmeshvert  # Franka's detailed visual meshes
 
 
 def test_scene_accepts_obstacles_cameras_and_assets_from_the_caller(model):
@@ -102,11 +186,18 @@ def test_wrist_camera_looks_along_the_gripper(model):
     assert 60 <= model.cam("wrist_camera").fovy[0] <= 80
 
 
-def test_position_servos_hold_and_track_joint_targets_under_gravity(model):
+def test_position_servos_track_a_rate_limited_joint_motion_under_gravity_below_the_torque_limits(model):
     data = mujoco.MjData(model)
-    data.qpos[:] = HOME_QPOS
+    data.qpos[:] = data.ctrl[:] = HOME_QPOS
     target = HOME_QPOS + np.array([0.3, 0.2, -0.2, 0.3, 0.3, -0.3, 0.5])
-    data.ctrl[:] = target
-    for _ in range(int(1.0 / model.opt.timestep)):
-        mujoco.mj_step(model, data)
+    limiter = JointRateLimiter(control_period=0.1, timestep=model.opt.timestep)
+    limiter.reset(HOME_QPOS)
+    peak_torque = np.zeros(7)
+    for _ in range(15):
+        controls, _, _ = limiter.advance(target, data.qvel.copy())
+        for control in controls:
+            data.ctrl[:] = control
+            mujoco.mj_step(model, data)
+            peak_torque = np.maximum(peak_torque, np.abs(data.actuator_force))
     assert np.max(np.abs(data.qpos - target)) < 2e-3
+    assert np.all(peak_torque < TORQUE_LIMIT)

@@ -1,0 +1,33 @@
+"""From depth cameras to the obstacle cloud: back-projection, table / robot / keep-out removal, voxels and
+accumulation.
+
+`DepthPointCloud` is the library object (the env's wrist regime uses it); `DepthToPointCloudProcessorStep`
+is the same as a LeRobot processor step for a policy's preprocessor. Frames, units and conventions:
+`camera.py`; what is removed: `filters.py`.
+"""
+
+from lerobot_cape.perception.camera import PinholeIntrinsics, check_rigid_transform
+from lerobot_cape.perception.depth_cloud import (
+    DepthCamera,
+    DepthPointCloud,
+    mujoco_camera_pose,
+    mujoco_depth_camera,
+)
+from lerobot_cape.perception.filters import KeepOutBox, RobotBodyFilter, TablePlane, robot_collision_geoms
+from lerobot_cape.perception.voxels import VoxelCloud, fixed_size_cloud, voxel_downsample
+
+__all__ = [
+    "DepthCamera",
+    "DepthPointCloud",
+    "KeepOutBox",
+    "PinholeIntrinsics",
+    "RobotBodyFilter",
+    "TablePlane",
+    "VoxelCloud",
+    "check_rigid_transform",
+    "fixed_size_cloud",
+    "mujoco_camera_pose",
+    "mujoco_depth_camera",
+    "robot_collision_geoms",
+    "voxel_downsample",
+]
