@@ -101,7 +101,8 @@ def table_one_markdown(table: dict) -> str:
             continue
         paper = PAPER_TABLE[method]
         hz = "N/A" if paper["hz"] is None else f"{paper['hz']:.2f}"
-        lines.append(f"| {method} (paper) | " + " | ".join(paper["cells"]) + f" | {hz} |")
+        name = method.removesuffix(" (paper)")  # the paper's own numbers, under the paper's name
+        lines.append(f"| {name}, paper's Table I | " + " | ".join(paper["cells"]) + f" | {hz} |")
     episodes = sorted({s["episodes"] for row in table.values() for s in row["cells"].values()})
     lines.append("")
     lines.append(f"Values are SR/CR/NCR; episodes per cell: {', '.join(map(str, episodes))}. "
@@ -171,9 +172,15 @@ def sweep_markdown(records: list[dict], study: str, key: str) -> str:
     if not groups:
         return ""
     lines = [f"| method | task | {key} | episodes | SR/CR/NCR |", "|---|---|---|---|---|"]
+    # Only the settings the study varies: the rows' shared ones (geometry, candidates, ...) say nothing here.
+    values: dict[str, set] = {}
+    for _method, _task, settings in groups:
+        for k, v in settings:
+            values.setdefault(k, set()).add(str(v))
+    swept = {k for k, vs in values.items() if len(vs) > 1}
     for (method, task, settings), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], str(kv[0][2]))):
         s = summarise(rs)
-        value = ", ".join(f"{k}={v}" for k, v in settings) or "default"
+        value = ", ".join(f"{k}={v}" for k, v in settings if k in swept) or "default"
         lines.append(f"| {method} | {task} | {value} | {s['episodes']} | {_cell(s)} |")
     return "\n".join(lines)
 

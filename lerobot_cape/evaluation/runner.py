@@ -18,12 +18,14 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from unittest import mock
 
 import gymnasium as gym
 import torch
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.factory import make_env, make_env_config, make_env_pre_post_processors
 from lerobot.policies.factory import make_policy, make_pre_post_processors
+from lerobot.scripts import lerobot_eval
 from lerobot.scripts.lerobot_eval import rollout
 from lerobot.utils.io_utils import write_video
 from tqdm import tqdm
@@ -209,9 +211,11 @@ def _run_episode(env, policy, preprocessor, postprocessor, env_preprocessor, env
     torch.manual_seed(seed)  # the sampler's noise, so a rerun of an episode gives the same outcome
     # The policy's timing lists span its lifetime; this episode's entries are the ones added below.
     first_plans_before, refinements_before = len(policy.first_plan_wall_times), len(policy.refinement_wall_times)
-    rollout(_ResetHook(env, observer.on_reset), policy, env_preprocessor, env_postprocessor, preprocessor,
-            postprocessor, seeds=[seed], render_callback=observer.after_env_update,
-            predicted_latents_callback=observer.after_select_action)
+    # rollout draws a per-step bar that only SLURM turns off; ours counts episodes, so its bar goes.
+    with mock.patch.object(lerobot_eval, "inside_slurm", return_value=True):
+        rollout(_ResetHook(env, observer.on_reset), policy, env_preprocessor, env_postprocessor, preprocessor,
+                postprocessor, seeds=[seed], render_callback=observer.after_env_update,
+                predicted_latents_callback=observer.after_select_action)
     wall = time.perf_counter() - observer.started
     metrics = env.call("episode_metrics")[0]
     if metrics is None or metrics.seed != seed:
