@@ -21,7 +21,42 @@ from lerobot_cape.robot.panda_model import (
 WRIST_CAMERA = "wrist_camera"
 
 
-class WristDepthCamera:
+def _visible(*groups: int, sites: bool) -> mujoco.MjvOption:
+    """Scene options drawing only these geom groups (and the sites' default groups when `sites`)."""
+    option = mujoco.MjvOption()
+    option.geomgroup[:] = 0
+    for group in groups:
+        option.geomgroup[group] = 1
+    if not sites:
+        option.sitegroup[:] = 0
+    return option
+
+
+class _OffscreenCamera:
+    """A MuJoCo `Renderer` of one size, opened on first use and closed with the camera."""
+
+    def __init__(self, model: mujoco.MjModel, height: int, width: int, option: mujoco.MjvOption, depth: bool):
+        self.model, self.height, self.width, self.option = model, height, width, option
+        self._depth = depth
+        self._renderer: mujoco.Renderer | None = None
+
+    def _render(self, data: mujoco.MjData, camera) -> np.ndarray:
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, self.height, self.width)
+            if self._depth:
+                self._renderer.enable_depth_rendering()
+        self._renderer.update_scene(data, camera=camera, scene_option=self.option)
+        if not self._depth:
+            self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        return self._renderer.render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+class WristDepthCamera(_OffscreenCamera):
     """Depth images of the obstacles alone, back-projected to world points.
 
     Only the obstacle geom group is drawn, so the robot, the table and the target object never
@@ -30,32 +65,20 @@ class WristDepthCamera:
     """
 
     def __init__(self, model: mujoco.MjModel, height: int, width: int, max_depth: float):
-        self.model = model
-        self.height, self.width, self.max_depth = height, width, max_depth
+        super().__init__(model, height, width, _visible(OBSTACLE_GROUP, sites=True), depth=True)
+        self.max_depth = max_depth
         self.camera_id = model.camera(WRIST_CAMERA).id
         self.fovy = float(model.cam_fovy[self.camera_id])
-        self.option = mujoco.MjvOption()
-        self.option.geomgroup[:] = 0
-        self.option.geomgroup[OBSTACLE_GROUP] = 1
-        self._renderer: mujoco.Renderer | None = None
+        # Built once: the ray grid of the camera's intrinsics is the same at every step.
+        self._cloud = DepthPointCloud([mujoco_depth_camera(model, WRIST_CAMERA, height, width, max_depth)],
+                                      table_plane=None)
 
     def world_points(self, data: mujoco.MjData) -> np.ndarray:
-        if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, self.height, self.width)
-            self._renderer.enable_depth_rendering()
-        self._renderer.update_scene(data, camera=self.camera_id, scene_option=self.option)
-        depth = self._renderer.render()
-        camera = mujoco_depth_camera(self.model, WRIST_CAMERA, self.height, self.width, self.max_depth)
-        cloud = DepthPointCloud([camera], table_plane=None)
-        return cloud.frame_points(camera.name, depth, world_from_camera=mujoco_camera_pose(data, self.camera_id))
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        depth = self._render(data, self.camera_id)
+        return self._cloud.frame_points(WRIST_CAMERA, depth, world_from_camera=mujoco_camera_pose(data, self.camera_id))
 
 
-class SceneDepthCamera:
+class SceneDepthCamera(_OffscreenCamera):
     """Depth images of everything a real depth camera would see (table, obstacles, robot, target object; no
     sites), for `lerobot_cape.perception` to segment as it would a real camera's frames.
 
@@ -66,54 +89,25 @@ class SceneDepthCamera:
     """
 
     def __init__(self, model: mujoco.MjModel, camera: str, height: int, width: int, max_depth: float):
-        self.model, self.camera_id = model, model.camera(camera).id
-        self.height, self.width = height, width
+        option = _visible(TABLE_GROUP, OBSTACLE_GROUP, ROBOT_COLLISION_GROUP, TARGET_GROUP, sites=False)
+        super().__init__(model, height, width, option, depth=True)
+        self.camera_id = model.camera(camera).id
         self.spec: DepthCamera = mujoco_depth_camera(model, camera, height, width, max_depth)
-        self.option = mujoco.MjvOption()
-        self.option.geomgroup[:] = 0
-        for group in (TABLE_GROUP, OBSTACLE_GROUP, ROBOT_COLLISION_GROUP, TARGET_GROUP):
-            self.option.geomgroup[group] = 1
-        self.option.sitegroup[:] = 0
-        self._renderer: mujoco.Renderer | None = None
 
     def render(self, data: mujoco.MjData) -> np.ndarray:
         """(height, width) float32 z-depth in metres (the far plane where nothing is hit)."""
-        if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, self.height, self.width)
-            self._renderer.enable_depth_rendering()
-        self._renderer.update_scene(data, camera=self.camera_id, scene_option=self.option)
-        return self._renderer.render()
+        return self._render(data, self.camera_id)
 
     def pose(self, data: mujoco.MjData) -> np.ndarray:
         return mujoco_camera_pose(data, self.camera_id)
 
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
 
-
-class SceneCamera:
+class SceneCamera(_OffscreenCamera):
     """RGB frames of the whole scene for videos: shadows and MSAA off (the model sets offsamples=0)."""
 
     def __init__(self, model: mujoco.MjModel, height: int, width: int):
-        self.model = model
-        self.height, self.width = height, width
-        self.option = mujoco.MjvOption()
-        self.option.geomgroup[:] = 0
-        for group in (TABLE_GROUP, OBSTACLE_GROUP, ROBOT_VISUAL_GROUP, TARGET_GROUP):
-            self.option.geomgroup[group] = 1
-        self.option.sitegroup[:] = 0
-        self._renderer: mujoco.Renderer | None = None
+        option = _visible(TABLE_GROUP, OBSTACLE_GROUP, ROBOT_VISUAL_GROUP, TARGET_GROUP, sites=False)
+        super().__init__(model, height, width, option, depth=False)
 
     def render(self, data: mujoco.MjData) -> np.ndarray:
-        if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, self.height, self.width)
-        self._renderer.update_scene(data, camera=SCENE_CAMERA, scene_option=self.option)
-        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-        return self._renderer.render()
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        return self._render(data, SCENE_CAMERA)
