@@ -24,8 +24,9 @@ import platform
 import shutil
 import subprocess
 import sys
+import threading
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from pathlib import Path
 
 from tqdm import tqdm
@@ -161,12 +162,14 @@ class StageClock:
     def __init__(self, out: Path):
         self.path = out / STAGE_TIMES
         self.times: dict[str, float] = json.loads(self.path.read_text()) if self.path.exists() else {}
+        self._lock = threading.Lock()  # the two trainings finish in their own threads
 
     def record(self, stage: str, started: float, accumulate: bool = False) -> None:
         """Stores the time since `started`; `accumulate` adds it to earlier invocations' (evaluation resumes)."""
-        seconds = time.perf_counter() - started + (self.times.get(stage, 0.0) if accumulate else 0.0)
-        self.times[stage] = round(seconds, 1)
-        self.path.write_text(json.dumps(self.times, indent=2))
+        with self._lock:
+            seconds = time.perf_counter() - started + (self.times.get(stage, 0.0) if accumulate else 0.0)
+            self.times[stage] = round(seconds, 1)
+            self.path.write_text(json.dumps(self.times, indent=2))
 
 
 def make_data(config: dict, out: Path) -> tuple[Path, bool]:
@@ -229,6 +232,24 @@ def train_dp(config: dict, out: Path, dataset_root: Path) -> tuple[Path, bool]:
           f"--dataset.root={dp_dataset}", f"--output_dir={train_dir}"], out / "train_dp.log")
     write_guided_checkpoint(train_dir / "checkpoints" / "last" / "pretrained_model", guided)
     return guided, True
+
+
+def train_both(config: dict, out: Path, dataset_root: Path, clock: StageClock) -> tuple[Path, Path]:
+    """CAPE's and Diffusion Policy's trainings side by side: each runs one torch thread, so on two or
+    more cores the pair takes about as long as the slower one instead of their sum."""
+
+    def timed(stage: str, run) -> Path:
+        started = time.perf_counter()
+        path, trained = run(config, out, dataset_root)
+        if trained:
+            clock.record(stage, started)
+        return path
+
+    side_by_side = (os.cpu_count() or 1) >= 2
+    with ThreadPoolExecutor(max_workers=2 if side_by_side else 1) as pool:
+        cape = pool.submit(timed, "train_s", train)
+        dp = pool.submit(timed, "train_dp_s", train_dp)
+        return cape.result(), dp.result()
 
 
 def _job_worker(policy_path: str, job: Job, out: str, env_kwargs: dict,
@@ -318,14 +339,7 @@ def main(argv: list[str] | None = None) -> None:
         dataset_root, made = make_data(config, args.out)
         if made:
             clock.record("data_s", stage_started)
-        stage_started = time.perf_counter()
-        policy_path, trained = train(config, args.out, dataset_root)
-        if trained:
-            clock.record("train_s", stage_started)
-        stage_started = time.perf_counter()
-        dp_policy_path, trained = train_dp(config, args.out, dataset_root)
-        if trained:
-            clock.record("train_dp_s", stage_started)
+        policy_path, dp_policy_path = train_both(config, args.out, dataset_root, clock)
     if dp_policy_path is not None:
         dp_policy_path = _guided_checkpoint(dp_policy_path, args.out)
     stage_started = time.perf_counter()
