@@ -46,6 +46,9 @@ class PandaClutterEnvConfig(EnvConfig):
         else "eval"; a value given here wins over the variable, and the resolved split is kept here.
     front_camera: wrist regime only: the fixed front camera's depth frame (front_camera_height x
         front_camera_width) is added to the cloud every step too, like the paper's real front + wrist setup.
+    wrist_segmentation: wrist regime only: "robot_model" (default) keeps what a real depth camera gives and
+        removes table, target and robot with `lerobot_cape.perception`; "render" draws the obstacles alone
+        (perfect segmentation, the benchmark's earlier wrist regime), for comparing the two.
 
     The point cloud and its mask are FeatureType.ENV: LeRobot hands them to the policy as
     `observation.point_cloud` / `observation.point_cloud_mask`, and a policy whose normalization
@@ -62,6 +65,7 @@ class PandaClutterEnvConfig(EnvConfig):
     render_width: int = 640
     layout_split: str | None = None
     front_camera: bool = False
+    wrist_segmentation: str = "robot_model"
     front_camera_height: int = 240
     front_camera_width: int = 320
     features: dict[str, PolicyFeature] = field(default_factory=dict)
@@ -82,6 +86,12 @@ class PandaClutterEnvConfig(EnvConfig):
             raise ValueError(f"front_camera: expected true or false, got {self.front_camera!r}")
         if self.front_camera and self.regime != "wrist":
             raise ValueError(f"front_camera: expected a wrist-regime task (<scene>_wrist), got {self.task!r}")
+        if self.wrist_segmentation not in ("robot_model", "render"):
+            raise ValueError(
+                f"wrist_segmentation: expected 'robot_model' or 'render', got {self.wrist_segmentation!r}")
+        if self.front_camera and self.wrist_segmentation != "robot_model":
+            raise ValueError("front_camera: expected wrist_segmentation 'robot_model' (the front view goes through "
+                             f"lerobot_cape.perception), got {self.wrist_segmentation!r}")
         for name in (
             "point_cloud_size",
             "max_episode_steps",
@@ -120,6 +130,7 @@ class PandaClutterEnvConfig(EnvConfig):
             "render_width": self.render_width,
             "layout_split": self.layout_split,
             "front_camera": self.front_camera,
+            "wrist_segmentation": self.wrist_segmentation,
             "front_camera_size": (self.front_camera_height, self.front_camera_width),
         }
 

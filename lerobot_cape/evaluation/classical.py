@@ -10,8 +10,8 @@ runner executes them through the same env, IK and joint servos:
   info's `initial_pose`), which no learned method sees: an upper bound.
 - `OmplObservedCloudPolicy` ("OMPL (observed cloud)"): sees only the observation. Its validity check
   (`CloudValidityChecker`) tests the robot's collision geoms against the points it has received so
-  far; it estimates joints from the observed TCP pose by IK, re-plans every `m` waypoints and
-  whenever the rest of its path touches newly seen points, each plan under `plan_time_limit_s`.
+  far; it estimates joints from the observed TCP pose by IK and re-plans whenever the rest of its path
+  touches newly seen points (or, with `m` set, every m waypoints too), each plan under `plan_time_limit_s`.
 
 Joint paths become TCP waypoints every `waypoint_spacing` of TCP travel (the demonstrations'
 0.025 m), so the planners move at the pace the learned policies were trained on.
@@ -51,7 +51,10 @@ _PROBE_NAME, _PROBE_RADIUS = "cloud_probe", 1e-4
 class ClassicalPlannerConfig:
     """Settings of the classical planners (`planner` picks one of CLASSICAL_PLANNERS).
 
-    m: re-plan every m emitted waypoints (observed cloud only; the learned methods' m is 2).
+    m: also re-plan every m emitted waypoints (observed cloud only); None (default): only when newly seen
+        points invalidate the rest of the path, as a sense-plan-act planner does. On validation layouts
+        (10 episodes each) m = 2 gave the same outcomes on Env3 wrist and Env1 at 4.8x and 6x the time
+        (RRTConnect's fresh paths each 2 waypoints wander: Env1 episodes took 26-43 s instead of 3-6 s).
     plan_time_limit_s: wall-clock limit of one plan (observed cloud only; the true-geometry plan is
         bounded by `max_validity_checks` alone, so it is reproducible on any machine).
     max_validity_checks: OMPL's budget per plan, counted in validity checks.
@@ -63,7 +66,7 @@ class ClassicalPlannerConfig:
     """
 
     planner: str = OBSERVED_CLOUD
-    m: int = 2
+    m: int | None = None
     plan_time_limit_s: float = 1.0
     max_validity_checks: int = 50_000
     clearance: float = PLANNING_MARGIN
@@ -74,7 +77,7 @@ class ClassicalPlannerConfig:
     def __post_init__(self):
         if self.planner not in CLASSICAL_PLANNERS:
             raise ValueError(f"planner: expected one of {list(CLASSICAL_PLANNERS)}, got {self.planner!r}")
-        if int(self.m) < 1:
+        if self.m is not None and int(self.m) < 1:
             raise ValueError(f"m: expected a positive number of waypoints, got {self.m}")
         if not self.plan_time_limit_s > 0:
             raise ValueError(
@@ -225,8 +228,8 @@ class OmplTrueGeometryPolicy(_WaypointPolicy):
 
 
 class OmplObservedCloudPolicy(_WaypointPolicy):
-    """RRTConnect whose validity check sees only the received point clouds; re-plans every m waypoints
-    and whenever the rest of the current path comes closer than `clearance` to a newly seen point."""
+    """RRTConnect whose validity check sees only the received point clouds; re-plans whenever the rest of
+    the current path comes closer than `clearance` to a newly seen point (and every m waypoints if m is set)."""
 
     def __init__(self, config: ClassicalPlannerConfig):
         self.checker = CloudValidityChecker(config.clearance)
@@ -280,7 +283,8 @@ class OmplObservedCloudPolicy(_WaypointPolicy):
         if self._q_goal is None:
             self._q_goal = self._joints_of(goal, q_now)
         travelling = self._waypoints is not None and self._next < len(self._waypoints)
-        due = (self._waypoints is None or (travelling and self._since_plan >= self.config.m)
+        periodic = self.config.m is not None and self._since_plan >= self.config.m
+        due = (self._waypoints is None or (travelling and periodic)
                or (travelling and new_points and not self._rest_is_valid()))
         if due:
             started = time.perf_counter()

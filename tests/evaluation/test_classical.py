@@ -61,3 +61,31 @@ def test_straight_constant_speed_path_has_no_turning_and_no_jerk_and_a_zigzag_ha
     assert turning_angle(zigzag) > 10.0 and mean_squared_jerk(zigzag, 0.1) > 100.0
     hover = np.vstack([line, line[-1] + 1e-4 * np.ones((5, 3))])  # sub-millimetre jitter at the goal
     assert turning_angle(hover) == pytest.approx(0.0, abs=1e-6)
+
+
+def _observed_cloud_replans(m) -> tuple[int, int]:
+    """(plans after the first, waypoints emitted) of the observed-cloud planner over 8 steps of a full-regime
+    episode, whose cloud is complete from the first step."""
+    import torch
+
+    from lerobot_cape.constants import OBS_GOAL, OBS_POINT_CLOUD, OBS_POINT_CLOUD_MASK, OBS_STATE
+    from lerobot_cape.envs.panda_clutter_env import PandaClutterEnv
+    from lerobot_cape.evaluation.classical import load_classical_policy
+
+    policy, _, _ = load_classical_policy({"planner": "ompl_observed_cloud", "m": m})
+    env = PandaClutterEnv("easy", "full", layout_split="validation", render_mode=None)
+    observation, _ = env.reset(seed=0)
+    policy.reset()
+    for _ in range(8):
+        batch = {key: torch.as_tensor(observation[name])[None].float() for key, name in (
+            (OBS_STATE, "agent_pos"), (OBS_GOAL, "goal"), (OBS_POINT_CLOUD, "point_cloud"),
+            (OBS_POINT_CLOUD_MASK, "point_cloud_mask"))}
+        observation, *_ = env.step(policy.select_action(batch)[0].numpy())
+    env.close()
+    return len(policy.refinement_wall_times), policy._next
+
+
+def test_observed_cloud_planner_keeps_a_valid_path_and_replans_every_m_waypoints_only_when_asked():
+    assert _observed_cloud_replans(None) == (0, 8)
+    replans, _ = _observed_cloud_replans(2)
+    assert replans == 3  # after waypoints 2, 4 and 6

@@ -107,3 +107,21 @@ def test_robot_filter_hull_grid_answers_as_every_hull_face_would():
         every_face = (points @ planes[:, :3].T + planes[:, 3]).max(axis=1) < 0.001
         assert 0.05 < every_face.mean() < 0.5
         assert np.array_equal(robot._hulls[geom].within_margin(points), every_face)
+
+
+def test_wrist_segmentation_is_a_command_line_env_field_and_bad_values_name_it():
+    @dataclass
+    class Cli:
+        env: EnvConfig
+
+    base = ["--env.type=panda_clutter", "--env.task=medium_wrist"]
+    assert draccus.parse(Cli, args=base).env.gym_kwargs["wrist_segmentation"] == "robot_model"
+    render = draccus.parse(Cli, args=[*base, "--env.wrist_segmentation=render"]).env
+    env = PandaClutterEnv("medium", "wrist", layout_split="validation", render_mode=None,
+                          wrist_segmentation=render.gym_kwargs["wrist_segmentation"])
+    assert env.wrist_segmentation == "render"
+    env.close()
+    with pytest.raises(ValueError, match="wrist_segmentation: expected 'robot_model' or 'render', got 'perfect'"):
+        PandaClutterEnvConfig(task="medium_wrist", wrist_segmentation="perfect")
+    with pytest.raises(ValueError, match="front_camera: expected wrist_segmentation 'robot_model'"):
+        PandaClutterEnvConfig(task="medium_wrist", front_camera=True, wrist_segmentation="render")
