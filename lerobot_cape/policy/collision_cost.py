@@ -37,7 +37,6 @@ LINK7_SPHERES: tuple[tuple[float, float, float, float], ...] = (
     (0.0, 0.045, -0.132, 0.056),
 )
 COLLISION_GEOMETRIES = ("sphere", "hand", "hand_wrist", "hand_wrist_sphere")
-_FAR = 1000.0  # m: where padding rows of the cloud are put for the nearest-point search
 
 
 def end_effector_spheres(geometry: str, sphere_radius: float) -> tuple[Tensor, Tensor]:
@@ -64,20 +63,17 @@ def sphere_centres(poses: Tensor, offsets: Tensor) -> Tensor:
 def nearest_obstacle_distance(centres: Tensor, point_cloud: PointCloud) -> Tensor:
     """(B, M, 3) points -> (B, M) distance to the nearest real cloud point (inf for an empty cloud).
 
-    The paper uses PyTorch3D's Chamfer distance; `torch.cdist` over (M, P) does the same one-sided
-    nearest neighbour without the dependency. The nearest point is found without autograd and the
-    distance to it recomputed with autograd: the same gradient as differentiating the min over all P
-    distances, at a fraction of the backward cost.
+    The paper uses PyTorch3D's Chamfer distance; the cloud's nearest-point index (k-d trees on the CPU,
+    `lerobot_cape.policy.nearest`) does the same one-sided nearest neighbour without the dependency. The
+    nearest point is found without autograd and the distance to it recomputed with autograd: the same
+    gradient as differentiating the min over all P distances, at a fraction of the cost.
     """
     if point_cloud.points.shape[1] == 0:
         # Kept attached to `centres` so that a cost built on it still has a (zero) gradient.
         return centres[..., 0] * 0.0 + torch.inf
     points = point_cloud.points.to(centres.dtype)
     with torch.no_grad():
-        # Padding rows are moved 1 km away instead of masking the (M, P) distances: the same nearest real
-        # point, and masking the broadcast distance matrix took 1.5 ms of a 2.2 ms hand-guidance step.
-        far = torch.where(point_cloud.mask.unsqueeze(-1), points, torch.full_like(points, _FAR))
-        nearest_index = torch.cdist(centres, far).argmin(dim=-1)
+        nearest_index = point_cloud.nearest_index().query(centres).to(points.device)
     nearest_point = points.gather(1, nearest_index.unsqueeze(-1).expand(-1, -1, 3))
     nearest = torch.linalg.vector_norm(centres - nearest_point, dim=-1)
     # A point with no real point in the cloud (all masked) is infinitely far: no cost.

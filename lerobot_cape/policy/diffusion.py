@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor, nn
+
+from lerobot_cape.policy.nearest import NearestPointIndex
 
 
 def exponential_beta_schedule(num_diffusion_steps: int, beta_start: float, beta_end: float) -> Tensor:
@@ -88,10 +90,20 @@ class TaskContext:
 
 @dataclass
 class PointCloud:
-    """Obstacle points in metres, world frame, with a mask of the real ones (padding rows are ignored)."""
+    """Obstacle points in metres, world frame, with a mask of the real ones (padding rows are ignored).
+
+    `index` answers nearest-point queries; it is built on first use and kept with the cloud, so every
+    query against one observation shares it.
+    """
 
     points: Tensor  # (B, P, 3)
     mask: Tensor  # (B, P) bool
+    index: NearestPointIndex | None = field(default=None, repr=False, compare=False)
+
+    def nearest_index(self) -> NearestPointIndex:
+        if self.index is None:
+            self.index = NearestPointIndex(self.points, self.mask)
+        return self.index
 
 
 EpsModel = Callable[[Tensor, int, TaskContext], Tensor]
@@ -113,7 +125,8 @@ def guidance_gradient(mu: Tensor, cost: GuidanceCost, point_cloud: PointCloud) -
     with torch.inference_mode(False), torch.enable_grad():
         tau = mu.detach().clone().requires_grad_(True)
         # Tensors made under inference mode cannot be saved for backward: work on copies.
-        cloud = PointCloud(points=point_cloud.points.clone(), mask=point_cloud.mask.clone())
+        cloud = PointCloud(points=point_cloud.points.clone(), mask=point_cloud.mask.clone(),
+                           index=point_cloud.nearest_index())
         (gradient,) = torch.autograd.grad(cost(tau, cloud).sum(), tau)
     return gradient
 

@@ -91,7 +91,8 @@ def prior_seeded_refinement(
 
 def repeat_cloud(point_cloud: PointCloud, k: int) -> PointCloud:
     """Each environment's cloud repeated k times (rows b*k .. b*k+k-1)."""
-    return PointCloud(point_cloud.points.repeat_interleave(k, dim=0), point_cloud.mask.repeat_interleave(k, dim=0))
+    return PointCloud(point_cloud.points.repeat_interleave(k, dim=0), point_cloud.mask.repeat_interleave(k, dim=0),
+                      index=point_cloud.nearest_index().repeated(k))
 
 
 def repeat_candidates(context: TaskContext, point_cloud: PointCloud, k: int) -> tuple[TaskContext, PointCloud]:

@@ -1,5 +1,6 @@
 """The collision cost: sum over waypoints of max(0, r + eps - d(p)), in metres, ignoring masked points."""
 
+import pytest
 import torch
 
 from lerobot_cape.policy.collision_cost import SphereCollisionCost
@@ -58,3 +59,24 @@ def test_thousands_of_points_are_handled_per_batch_element():
     tau = torch.rand(2, 32, 9, generator=generator)
     cost = _cost()(tau, PointCloud(points, mask))
     assert cost[0] > 0 and cost[1] == 0
+
+
+def test_nearest_point_index_finds_the_brute_force_nearest_real_point_and_repeated_rows_share_trees():
+    from lerobot_cape.policy.nearest import NearestPointIndex
+
+    generator = torch.Generator().manual_seed(0)
+    points = torch.rand(3, 500, 3, generator=generator)
+    mask = torch.rand(3, 500, generator=generator) > 0.3
+    mask[2] = False  # a row without real points
+    centres = torch.rand(3, 64, 3, generator=generator)
+    index = NearestPointIndex(points, mask)
+    found = index.query(centres)
+    far = torch.where(mask.unsqueeze(-1), points, torch.full_like(points, 1e3))
+    brute = torch.cdist(centres.double(), far.double()).argmin(dim=-1)
+    assert torch.equal(found[:2], brute[:2]) and bool(mask[0, found[0]].all())
+    assert torch.equal(found[2], torch.zeros(64, dtype=torch.long))
+    repeated = index.repeated(2)
+    assert torch.equal(repeated.query(centres.repeat_interleave(2, dim=0))[::2], found)
+    assert repeated._trees is index._trees
+    with pytest.raises(ValueError, match="centres: expected 6 rows"):
+        repeated.query(centres)

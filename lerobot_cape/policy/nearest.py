@@ -1,0 +1,59 @@
+"""The nearest real point of an obstacle cloud for many query points: the collision cost's inner loop.
+
+On the CPU each cloud row gets a k-d tree (scipy's cKDTree) over its real points, built on first use and
+then shared by every query against that observation: both guided steps of a refinement, the prior-quality
+check, and the candidates of a batched rung, which repeat the row. Brute force over the (M, P) distance
+matrix (torch.cdist, then argmin) measured 3.0 ms for the 256 sphere centres of a hand-geometry plan
+against 2,048 points and 112 ms for the 4,096 samples that rank four candidates, against 1.1 ms and 6.0 ms
+with the trees (tree build included, one thread, on the loaded 2-core machine). On other devices the
+brute force stays: there it is one batched kernel.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+from torch import Tensor
+
+_FAR = 1000.0  # m: where the brute force puts padding rows so that they are never the nearest
+
+
+class NearestPointIndex:
+    """Nearest-real-point queries against a (B, P, 3) cloud with a (B, P) mask of its real points."""
+
+    def __init__(self, points: Tensor, mask: Tensor):
+        self._points, self._mask = points, mask.bool()
+        self._trees: list[tuple[cKDTree, np.ndarray] | None] = [None] * points.shape[0]
+        self._rows = np.arange(points.shape[0])  # query row b is answered by cloud row _rows[b]
+
+    def repeated(self, k: int) -> NearestPointIndex:
+        """The index of the cloud with each row repeated k times (rows b*k .. b*k+k-1), sharing its trees."""
+        other = object.__new__(NearestPointIndex)
+        other._points, other._mask, other._trees = self._points, self._mask, self._trees
+        other._rows = np.repeat(self._rows, k)
+        return other
+
+    def _tree(self, row: int) -> tuple[cKDTree, np.ndarray] | None:
+        if self._trees[row] is None:
+            real = np.flatnonzero(self._mask[row].cpu().numpy())
+            if len(real):
+                self._trees[row] = (cKDTree(self._points[row].cpu().numpy()[real].astype(np.float64)), real)
+        return self._trees[row]
+
+    def query(self, centres: Tensor) -> Tensor:
+        """(B, M, 3) query points -> (B, M) index into each row of the nearest real point (0 in a row with none)."""
+        if len(self._rows) != centres.shape[0]:
+            raise ValueError(f"centres: expected {len(self._rows)} rows (one per cloud row), got {centres.shape[0]}")
+        if self._points.device.type != "cpu":
+            points = self._points[torch.as_tensor(self._rows, device=self._points.device)].to(centres.dtype)
+            mask = self._mask[torch.as_tensor(self._rows, device=self._points.device)]
+            far = torch.where(mask.unsqueeze(-1), points, torch.full_like(points, _FAR))
+            return torch.cdist(centres.detach(), far).argmin(dim=-1)
+        queries = centres.detach().to(torch.float64).numpy()
+        nearest = np.zeros(centres.shape[:2], dtype=np.int64)
+        for b, row in enumerate(self._rows):
+            tree = self._tree(int(row))
+            if tree is not None:
+                nearest[b] = tree[1][tree[0].query(queries[b], k=1)[1]]
+        return torch.from_numpy(nearest)
