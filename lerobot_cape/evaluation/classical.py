@@ -53,8 +53,9 @@ class ClassicalPlannerConfig:
 
     m: also re-plan every m emitted waypoints (observed cloud only); None (default): only when newly seen
         points invalidate the rest of the path, as a sense-plan-act planner does. On validation layouts
-        (10 episodes each) m = 2 gave the same outcomes on Env3 wrist and Env1 at 4.8x and 6x the time
-        (RRTConnect's fresh paths each 2 waypoints wander: Env1 episodes took 26-43 s instead of 3-6 s).
+        (10 episodes each) m = 2 gave the same outcome in all 20 episodes of Env1 and Env3 wrist, at 7.3x
+        and 4.8x the wall time: a fresh RRTConnect path every 2 waypoints wanders (Env1's successes took
+        59-118 steps and 27-69 s instead of 43-66 steps and 2-6 s).
     plan_time_limit_s: wall-clock limit of one plan (observed cloud only; the true-geometry plan is
         bounded by `max_validity_checks` alone, so it is reproducible on any machine).
     max_validity_checks: OMPL's budget per plan, counted in validity checks.
