@@ -129,18 +129,26 @@ def main(argv: list[str] | None = None) -> None:
         "pixels, uint16 mm"
     )
     for name, (camera, depth) in frames.items():
-        cloud = DepthPointCloud(
-            [camera], robot=RobotBodyFilter(model, [f"robot_joint{i + 1}" for i in range(7)])
-        )
-        points = cloud.frame_points(name, depth, HOME_QPOS)
-        ms = _median_ms(lambda c=cloud, n=name, d=depth: c.frame_points(n, d, HOME_QPOS), args.repeats)
-        print(
-            f"depth -> cloud, {name:13s}: {ms:6.2f} ms median of {args.repeats} (target <= 5 ms), "
-            f"{len(points)} points kept"
-        )
+        for stride in ("auto", 1):
+            cloud = DepthPointCloud(
+                [camera], robot=RobotBodyFilter(model, [f"robot_joint{i + 1}" for i in range(7)]),
+                pixel_stride=stride,
+            )
+            points = cloud.frame_points(name, depth, HOME_QPOS)
+            ms = _median_ms(lambda c=cloud, n=name, d=depth: c.frame_points(n, d, HOME_QPOS), args.repeats)
+            print(
+                f"depth -> cloud, {name:13s} pixel stride {stride} ({cloud.pixel_strides[name]}): {ms:6.2f} ms "
+                f"median of {args.repeats} (target <= 5 ms), {len(points)} points kept"
+            )
 
     camera, depth = frames[SCENE_CAMERA]
-    step = DepthToPointCloudProcessorStep(cameras=[camera_to_dict(camera)], point_cloud_size=2048)
+    for stride in ("auto", 1):
+        step = DepthToPointCloudProcessorStep(cameras=[camera_to_dict(camera)], point_cloud_size=2048,
+                                              pixel_stride=stride)
+        _refinement_through_processor(step, camera, depth, args.steps, f"pixel stride {stride}")
+
+
+def _refinement_through_processor(step, camera, depth, steps: int, label: str) -> None:
     policy = _random_cape_policy()
     generator = torch.Generator().manual_seed(1)
     fixed_cloud = torch.rand(1, 2048, 3, generator=generator) * torch.tensor([0.1, 0.4, 0.3]) + torch.tensor(
@@ -165,7 +173,7 @@ def main(argv: list[str] | None = None) -> None:
             step.reset()
             policy.refinement_wall_times.clear()
             processing = []
-            for _ in range(args.steps):
+            for _ in range(steps):
                 start = time.perf_counter()
                 observation = dict(base)
                 if feed_frames:
@@ -182,7 +190,7 @@ def main(argv: list[str] | None = None) -> None:
     raw_ms = 1000 * statistics.median(through_processor)
     print(f"CAPE refinement, fixed 2048-point cloud:          {fixed_ms:6.2f} ms ({1000 / fixed_ms:6.1f} Hz)")
     print(
-        f"CAPE refinement + a raw {HEIGHT * WIDTH}-point frame processed: {raw_ms:6.2f} ms "
+        f"CAPE refinement + a raw {HEIGHT * WIDTH}-point frame processed ({label}): {raw_ms:6.2f} ms "
         f"({1000 / raw_ms:6.1f} Hz, "
         f"ratio {raw_ms / fixed_ms:4.2f}, target <= 1.5 and >= 100 Hz), median of {len(through_processor)}"
     )

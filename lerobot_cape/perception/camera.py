@@ -113,6 +113,12 @@ def as_depth_image(name: str, depth, intrinsics: PinholeIntrinsics) -> np.ndarra
     return depth
 
 
+def auto_pixel_stride(intrinsics: PinholeIntrinsics, max_depth: float, voxel_size: float) -> int:
+    """The largest pixel stride whose neighbouring samples, on a surface facing the camera at its farthest
+    valid depth, are still at most one voxel apart: finer pixels only put more points into the same voxels."""
+    return max(1, int(voxel_size * min(intrinsics.fx, intrinsics.fy) / max_depth))
+
+
 class RayGrid:
     """Per-pixel ray directions of one camera, computed once: back-projection is then a few array passes.
 
@@ -123,11 +129,14 @@ class RayGrid:
     per-pixel buffers are reused, so a frame costs no full-size conversion or allocation.
     """
 
-    def __init__(self, intrinsics: PinholeIntrinsics):
-        self.intrinsics = intrinsics
-        self.x = ((np.arange(intrinsics.width) - intrinsics.cx) / intrinsics.fx).astype(np.float32)
-        self.y = ((np.arange(intrinsics.height) - intrinsics.cy) / intrinsics.fy).astype(np.float32)
-        pixels = intrinsics.width * intrinsics.height
+    def __init__(self, intrinsics: PinholeIntrinsics, stride: int = 1):
+        if isinstance(stride, bool) or not isinstance(stride, int | np.integer) or stride < 1:
+            raise ValueError(f"pixel_stride: expected a positive int, got {stride!r}")
+        self.intrinsics, self.stride = intrinsics, int(stride)
+        # Every stride-th pixel of every stride-th row (RealSense's decimation filter keeps one in s x s too).
+        self.x = ((np.arange(0, intrinsics.width, stride) - intrinsics.cx) / intrinsics.fx).astype(np.float32)
+        self.y = ((np.arange(0, intrinsics.height, stride) - intrinsics.cy) / intrinsics.fy).astype(np.float32)
+        pixels = len(self.x) * len(self.y)
         self._height = np.empty(pixels, dtype=np.float32)
         self._keep = np.empty(pixels, dtype=bool)
         self._test = np.empty(pixels, dtype=bool)
@@ -140,7 +149,7 @@ class RayGrid:
             np.add(
                 (float(h[1]) * self.y)[:, None],
                 (float(h[0]) * self.x + float(h[2]))[None, :],
-                out=self._along.reshape(self.intrinsics.height, self.intrinsics.width),
+                out=self._along.reshape(len(self.y), len(self.x)),
             )
             self._along_key = key
         return self._along
@@ -154,14 +163,17 @@ class RayGrid:
         max_depth: float,
         plane: tuple[np.ndarray, float, float] | None = None,
     ) -> np.ndarray:
-        """(K, 3) float32 world points of the pixels with min_depth < z < max_depth (NaN and inf fail both).
+        """(K, 3) float32 world points of the pixels with min_depth < z < max_depth (NaN and inf fail both),
+        every `stride`-th pixel of every `stride`-th row.
 
         `depth` is the (H, W) frame in its own unit, `scale` metres per unit. `plane` = (unit normal n,
         offset b, margin): pixels whose world point has n . p - b <= margin are dropped before their 3-D
         coordinates are formed (the table is most of a typical frame).
         """
         rotation, translation = world_from_camera[:3, :3], world_from_camera[:3, 3]
-        width = self.intrinsics.width
+        width = len(self.x)
+        if self.stride > 1:
+            depth = depth[:: self.stride, :: self.stride]
         depth = depth.reshape(-1)
         keep, test = self._keep, self._test
         np.greater(depth, np.float32(min_depth / scale), out=keep)

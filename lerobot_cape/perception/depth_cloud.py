@@ -17,6 +17,7 @@ from lerobot_cape.perception.camera import (
     PinholeIntrinsics,
     RayGrid,
     as_depth_image,
+    auto_pixel_stride,
     check_rigid_transform,
     depth_scale,
 )
@@ -114,6 +115,10 @@ class DepthPointCloud:
         robot: the robot's body to remove (and to pose mounted cameras), or None.
         accumulate: keep the points of earlier frames (a camera that moves builds up a map); False keeps
             only the latest frame of each camera.
+        pixel_stride: back-project every s-th pixel of every s-th row; "auto" picks per camera the largest s
+            whose samples stay one voxel apart at its max_depth (`auto_pixel_stride`): 2 for the
+            benchmark's 640 x 480 front camera (fx 515 px, 2.5 m), 1 for the env's cameras and for a
+            RealSense D435's depth stream at 640 x 480 (fx about 385 px) to 2 m.
     """
 
     def __init__(
@@ -124,11 +129,19 @@ class DepthPointCloud:
         keep_out: tuple[KeepOutBox, ...] = (),
         robot: RobotBodyFilter | None = None,
         accumulate: bool = True,
+        pixel_stride: int | str = "auto",
     ):
         if not cameras:
             raise ValueError("cameras: expected at least one DepthCamera, got none")
+        if pixel_stride != "auto" and (isinstance(pixel_stride, bool) or not isinstance(pixel_stride, int)
+                                       or pixel_stride < 1):
+            raise ValueError(f"pixel_stride: expected 'auto' or a positive int, got {pixel_stride!r}")
         self.cameras = {camera.name: camera for camera in cameras}
-        self._rays = {camera.name: RayGrid(camera.intrinsics) for camera in cameras}
+        self.pixel_strides = {
+            c.name: auto_pixel_stride(c.intrinsics, c.max_depth, voxel_size) if pixel_stride == "auto" else pixel_stride
+            for c in cameras
+        }
+        self._rays = {camera.name: RayGrid(camera.intrinsics, self.pixel_strides[camera.name]) for camera in cameras}
         mounted = [c for c in cameras if c.mount_body is not None]
         self._mount_ids = (
             {c.name: robot.model.body(c.mount_body).id for c in mounted} if robot is not None else {}

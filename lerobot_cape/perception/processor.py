@@ -85,6 +85,7 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
     point_cloud_size: P, rows of the output (LeRobot's env feature `point_cloud_size`).
     seed: of the random subsampling above P points, re-applied at every `reset()`.
     drop_images: remove the depth frames from the observation once used (the policy does not read them).
+    pixel_stride: "auto" or s: back-project every s-th pixel of every s-th row (`DepthPointCloud`).
     """
 
     cameras: list[dict[str, Any]] = field(default_factory=list)
@@ -102,6 +103,7 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
     accumulate: bool = True
     seed: int = 0
     drop_images: bool = True
+    pixel_stride: int | str = "auto"
 
     def __post_init__(self):
         cameras = [camera_from_dict(entry) if isinstance(entry, dict) else entry for entry in self.cameras]
@@ -127,6 +129,7 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
             tuple(KeepOutBox(**box) for box in self.keep_out),
             robot,
             self.accumulate,
+            self.pixel_stride,
         )
         self._template = self._make()
         self.reset()
@@ -218,6 +221,7 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
                 "accumulate",
                 "seed",
                 "drop_images",
+                "pixel_stride",
             )
         }
 

@@ -231,3 +231,23 @@ def test_processor_step_turns_robot_depth_frames_into_an_accumulated_fixed_size_
         }
     )
     assert torch.equal(again[OBS_POINT_CLOUD], first[OBS_POINT_CLOUD])
+
+
+def test_auto_pixel_stride_keeps_the_full_resolution_cloud_at_voxel_resolution(panda_scene):
+    from scipy.spatial import cKDTree
+
+    model, data, _, _ = panda_scene
+    frame = _render_depth(model, data, SCENE_CAMERA, 480, 640, (OBSTACLE_GROUP,))
+    camera = mujoco_depth_camera(model, SCENE_CAMERA, 480, 640, max_depth=2.5)
+    pose = mujoco_camera_pose(data, model.camera(SCENE_CAMERA).id)
+    auto = DepthPointCloud([camera])
+    assert auto.pixel_strides == {SCENE_CAMERA: 2}  # fx 515 px: 2 pixels are 9.7 mm apart at 2.5 m
+    strided = auto.frame_points(camera.name, frame, world_from_camera=pose)
+    full = DepthPointCloud([camera], pixel_stride=1).frame_points(camera.name, frame, world_from_camera=pose)
+    assert len(full) > 200
+    # Every full-resolution voxel keeps a neighbour within a voxel diagonal (measured: 365 of 476 voxels
+    # kept, every full-resolution point within 12.9 mm of one of them).
+    assert np.mean(cKDTree(strided).query(full)[0] <= 0.0174) >= 0.99
+    assert np.all(cKDTree(full).query(strided)[0] <= 0.0174)
+    with pytest.raises(ValueError, match="pixel_stride: expected 'auto' or a positive int, got 0"):
+        DepthPointCloud([camera], pixel_stride=0)
