@@ -8,6 +8,10 @@ fires, its escalations; MPD+Refine: K plans from noise, T passes), the first pla
 MPD+Refine ratio of mean refinement times. Wall time is measured around `select_action` calls that
 (re)plan, as read from `policy.first_plan_wall_times` / `policy.refinement_wall_times`.
 
+With `--checkpoint` and `--task` (e.g. `hard_full`) it also runs the three rows on that many real benchmark
+episodes (`--task-episodes`, validation layouts, the env's own clouds and the checkpoint's trained network),
+where the check fires as often as it does in the main job, and reports the same figures from their records.
+
 The escalation path: the check alone, and each rung of the ladder (K candidates in one batched call,
 beside K separate calls for comparison), timed directly on the same observation, since how often the
 check fires depends on the scene and the network.
@@ -131,12 +135,32 @@ def measure_escalation(policy: CapePolicy, observation: dict, repeats: int) -> l
     return figures
 
 
+def measure_task(checkpoint: str, method: str, task: str, episodes: int) -> tuple[list[float], list[float]]:
+    """(first plans, refinements) wall times of Table I's row `method` over real episodes of `task` on
+    validation layouts, run as the main job runs them (`evaluation.runner.run_job`)."""
+    import tempfile
+    from pathlib import Path
+
+    from lerobot_cape.evaluation.methods import Job, method_settings
+    from lerobot_cape.evaluation.reproduce import spread_episodes
+    from lerobot_cape.evaluation.runner import run_job
+
+    job = Job(method, task, spread_episodes(episodes), method_settings(method, task), "benchmark")
+    with tempfile.TemporaryDirectory() as out:
+        records = run_job(checkpoint, job, Path(out), {"layout_split": "validation"}, show_progress=False)
+    first = [t for r in records for t in r.first_plan_s or []]
+    return first, [t for r in records for t in r.refinement_s or []]
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", default=None, help="a pretrained_model directory (default: random)")
     parser.add_argument("--points", type=int, default=2048, help="obstacle points in the cloud")
     parser.add_argument("--episodes", type=int, default=10, help="episodes per planner (one first plan each)")
     parser.add_argument("--steps", type=int, default=21, help="select_action calls per episode")
+    parser.add_argument("--task", default=None,
+                        help="with --checkpoint: also time real episodes of this env task (e.g. hard_full)")
+    parser.add_argument("--task-episodes", type=int, default=10, help="episodes of --task per row")
     parser.add_argument(
         "--threads", type=int, default=1,
         help="torch intra-op threads (default 1: batch-1 planning is latency-bound, more threads mostly wait)",
@@ -165,6 +189,19 @@ def main(argv: list[str] | None = None) -> None:
             print(f"  escalation path, {label:55s} {ms:8.2f} ms")
     for method in ("CAPE (paper)", "CAPE"):
         print(f"mean refinement {method} / MPD+Refine: {means[method] / means['MPD+Refine']:5.3f} (target <= 0.25)")
+    if args.task:
+        if args.checkpoint is None:
+            raise SystemExit("--task: expected --checkpoint too (a random network's plans say nothing about a scene)")
+        task_means = {}
+        for method in ("CAPE (paper)", "CAPE", "MPD+Refine"):
+            first, refinements = measure_task(args.checkpoint, method, args.task, args.task_episodes)
+            median_ms, task_means[method] = statistics.median(refinements) * 1000, statistics.mean(refinements) * 1000
+            print(f"{method:13s} on {args.task} ({args.task_episodes} validation episodes): refinement median "
+                  f"{median_ms:8.2f} ms ({1000 / median_ms:7.1f} Hz), mean {task_means[method]:8.2f} ms, of "
+                  f"{len(refinements)}; first plan median {statistics.median(first) * 1000:8.2f} ms")
+        for method in ("CAPE (paper)", "CAPE"):
+            print(f"mean refinement on {args.task} {method} / MPD+Refine: "
+                  f"{task_means[method] / task_means['MPD+Refine']:5.3f} (target <= 0.25)")
 
 
 if __name__ == "__main__":

@@ -51,9 +51,12 @@ class NearestPointIndex:
             far = torch.where(mask.unsqueeze(-1), points, torch.full_like(points, _FAR))
             return torch.cdist(centres.detach(), far).argmin(dim=-1)
         queries = centres.detach().to(torch.float64).numpy()
+        # A non-finite query (a diverged plan) keeps index 0: its distance, recomputed from the query itself,
+        # is NaN whatever point it is paired with, as with the brute force.
+        finite = np.isfinite(queries).all(axis=-1)
         nearest = np.zeros(centres.shape[:2], dtype=np.int64)
         for b, row in enumerate(self._rows):
             tree = self._tree(int(row))
             if tree is not None:
-                nearest[b] = tree[1][tree[0].query(queries[b], k=1)[1]]
+                nearest[b, finite[b]] = tree[1][tree[0].query(queries[b, finite[b]], k=1)[1]]
         return torch.from_numpy(nearest)

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from lerobot_cape.policy.collision_cost import SphereCollisionCost
+from lerobot_cape.policy.collision_cost import SphereCollisionCost, nearest_obstacle_distance
 from lerobot_cape.policy.diffusion import PointCloud
 
 
@@ -80,3 +80,7 @@ def test_nearest_point_index_finds_the_brute_force_nearest_real_point_and_repeat
     assert repeated._trees is index._trees
     with pytest.raises(ValueError, match="centres: expected 6 rows"):
         repeated.query(centres)
+    diverged = centres.clone()
+    diverged[0, :3] = torch.nan
+    assert torch.equal(index.query(diverged)[:, 3:], found[:, 3:])
+    assert torch.isnan(nearest_obstacle_distance(diverged, PointCloud(points, mask))[0, :3]).all()
