@@ -1,16 +1,19 @@
 """Planning speed of the `cape` policy on this machine: prints figures, asserts nothing.
 
-Batch 1, a 2048-point obstacle cloud, fixed seeds; a randomly initialised network of the default size, or
-a checkpoint (`--checkpoint <pretrained_model dir>`). Reports, for the rows of Table I ("CAPE (paper)",
+Batch 1, a synthetic 2048-point slab across the straight line from start to goal, fixed seeds, a randomly
+initialised network of the default size (its plans run through the slab, so the prior-quality check fires
+on most refinements: the escalation path's worst case). Reports, for the rows of Table I ("CAPE (paper)",
 "CAPE", "MPD+Refine" with their inference settings from `evaluation.methods`): the median and mean
 refinement (CAPE (paper): delta network passes; CAPE: the same plus the prior-quality check and, where it
 fires, its escalations; MPD+Refine: K plans from noise, T passes), the first plan, and the CAPE /
 MPD+Refine ratio of mean refinement times. Wall time is measured around `select_action` calls that
 (re)plan, as read from `policy.first_plan_wall_times` / `policy.refinement_wall_times`.
 
-With `--checkpoint` and `--task` (e.g. `hard_full`) it also runs the three rows on that many real benchmark
-episodes (`--task-episodes`, validation layouts, the env's own clouds and the checkpoint's trained network),
-where the check fires as often as it does in the main job, and reports the same figures from their records.
+With `--checkpoint <pretrained_model dir>` it also runs the three rows on real benchmark episodes of
+`--task` (default hard_full; `--task-episodes` of them, validation layouts, the env's own clouds and the
+trained network), where the check fires as often as it does in the main job, and reports the same
+figures from their records. (A synthetic observation means nothing to a trained network: it bypasses the
+checkpoint's normalisation.)
 
 The escalation path: the check alone, and each rung of the ladder (K candidates in one batched call,
 beside K separate calls for comparison), timed directly on the same observation, since how often the
@@ -20,7 +23,6 @@ check fires depends on the scene and the network.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import statistics
 import time
@@ -54,16 +56,6 @@ def _random_policy(settings: dict) -> CapePolicy:
     stats = {ACTION: {"min": torch.tensor(_WORKSPACE_LOW), "max": torch.tensor(_WORKSPACE_HIGH)}}
     torch.manual_seed(0)
     return CapePolicy(config, dataset_stats=stats).eval()
-
-
-def _load_policy(checkpoint: str | None, method: str) -> CapePolicy:
-    """The policy of Table I's row `method` (its inference settings over the checkpoint's)."""
-    settings = METHODS[method]
-    if checkpoint is None:
-        return _random_policy(settings)
-    # The row's settings go through the config's own checks (dataclasses.replace runs __post_init__).
-    config = dataclasses.replace(CapeConfig.from_pretrained(checkpoint), **settings)
-    return CapePolicy.from_pretrained(checkpoint, config=config).eval()
 
 
 def _observation(points: int) -> dict[str, torch.Tensor]:
@@ -154,12 +146,12 @@ def measure_task(checkpoint: str, method: str, task: str, episodes: int) -> tupl
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--checkpoint", default=None, help="a pretrained_model directory (default: random)")
+    parser.add_argument("--checkpoint", default=None,
+                        help="a pretrained_model directory: also time real episodes of --task with it")
     parser.add_argument("--points", type=int, default=2048, help="obstacle points in the cloud")
     parser.add_argument("--episodes", type=int, default=10, help="episodes per planner (one first plan each)")
     parser.add_argument("--steps", type=int, default=21, help="select_action calls per episode")
-    parser.add_argument("--task", default=None,
-                        help="with --checkpoint: also time real episodes of this env task (e.g. hard_full)")
+    parser.add_argument("--task", default="hard_full", help="with --checkpoint: the env task of those episodes")
     parser.add_argument("--task-episodes", type=int, default=10, help="episodes of --task per row")
     parser.add_argument(
         "--threads", type=int, default=1,
@@ -171,10 +163,10 @@ def main(argv: list[str] | None = None) -> None:
 
     observation = _observation(args.points)
     print(f"torch threads: {torch.get_num_threads()}, 1-min load average {os.getloadavg()[0]:.2f}, batch 1, "
-          f"{args.points} points, network: {'checkpoint ' + args.checkpoint if args.checkpoint else 'random, default size'}")
+          f"{args.points} points, network: random, default size")
     means = {}
     for method in ("CAPE (paper)", "CAPE", "MPD+Refine"):
-        policy = _load_policy(args.checkpoint, method)
+        policy = _random_policy(METHODS[method])
         first, refinements = measure(policy, observation, args.episodes, args.steps)
         c = policy.config
         median_ms, means[method] = statistics.median(refinements) * 1000, statistics.mean(refinements) * 1000
@@ -189,9 +181,8 @@ def main(argv: list[str] | None = None) -> None:
             print(f"  escalation path, {label:55s} {ms:8.2f} ms")
     for method in ("CAPE (paper)", "CAPE"):
         print(f"mean refinement {method} / MPD+Refine: {means[method] / means['MPD+Refine']:5.3f} (target <= 0.25)")
-    if args.task:
-        if args.checkpoint is None:
-            raise SystemExit("--task: expected --checkpoint too (a random network's plans say nothing about a scene)")
+    if args.checkpoint:
+        print(f"checkpoint {args.checkpoint}, real episodes of {args.task}:")
         task_means = {}
         for method in ("CAPE (paper)", "CAPE", "MPD+Refine"):
             first, refinements = measure_task(args.checkpoint, method, args.task, args.task_episodes)

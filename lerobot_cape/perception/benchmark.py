@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> None:
         "pixels, uint16 mm"
     )
     for name, (camera, depth) in frames.items():
-        for stride in ("auto", 1):
+        for stride in (1, "auto"):
             cloud = DepthPointCloud(
                 [camera], robot=RobotBodyFilter(model, [f"robot_joint{i + 1}" for i in range(7)]),
                 pixel_stride=stride,
@@ -142,7 +142,7 @@ def main(argv: list[str] | None = None) -> None:
             )
 
     camera, depth = frames[SCENE_CAMERA]
-    for stride in ("auto", 1):
+    for stride in (1, "auto"):
         step = DepthToPointCloudProcessorStep(cameras=[camera_to_dict(camera)], point_cloud_size=2048,
                                               pixel_stride=stride)
         _refinement_through_processor(step, camera, depth, args.steps, f"pixel stride {stride}")

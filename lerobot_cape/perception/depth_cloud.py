@@ -115,10 +115,11 @@ class DepthPointCloud:
         robot: the robot's body to remove (and to pose mounted cameras), or None.
         accumulate: keep the points of earlier frames (a camera that moves builds up a map); False keeps
             only the latest frame of each camera.
-        pixel_stride: back-project every s-th pixel of every s-th row; "auto" picks per camera the largest s
-            whose samples stay one voxel apart at its max_depth (`auto_pixel_stride`): 2 for the
-            benchmark's 640 x 480 front camera (fx 515 px, 2.5 m), 1 for the env's cameras and for a
-            RealSense D435's depth stream at 640 x 480 (fx about 385 px) to 2 m.
+        pixel_stride: back-project every s-th pixel of every s-th row (1, the default: every pixel); "auto"
+            picks per camera the largest s whose samples stay one voxel apart at its max_depth
+            (`auto_pixel_stride`): 2 for the benchmark's 640 x 480 front camera (fx 515 px, 2.5 m), which
+            then keeps 365 of its 476 voxels, every other one within 12.9 mm, for 2.24 instead of 2.69 ms
+            a frame (idle); 1 for the env's cameras and for a RealSense D435 at 640 x 480 (fx ~385 px) to 2 m.
     """
 
     def __init__(
@@ -129,7 +130,7 @@ class DepthPointCloud:
         keep_out: tuple[KeepOutBox, ...] = (),
         robot: RobotBodyFilter | None = None,
         accumulate: bool = True,
-        pixel_stride: int | str = "auto",
+        pixel_stride: int | str = 1,
     ):
         if not cameras:
             raise ValueError("cameras: expected at least one DepthCamera, got none")

@@ -85,7 +85,7 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
     point_cloud_size: P, rows of the output (LeRobot's env feature `point_cloud_size`).
     seed: of the random subsampling above P points, re-applied at every `reset()`.
     drop_images: remove the depth frames from the observation once used (the policy does not read them).
-    pixel_stride: "auto" or s: back-project every s-th pixel of every s-th row (`DepthPointCloud`).
+    pixel_stride: s (default 1) or "auto": back-project every s-th pixel of every s-th row (`DepthPointCloud`).
     """
 
     cameras: list[dict[str, Any]] = field(default_factory=list)
@@ -103,7 +103,7 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
     accumulate: bool = True
     seed: int = 0
     drop_images: bool = True
-    pixel_stride: int | str = "auto"
+    pixel_stride: int | str = 1
 
     def __post_init__(self):
         cameras = [camera_from_dict(entry) if isinstance(entry, dict) else entry for entry in self.cameras]

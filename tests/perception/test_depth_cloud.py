@@ -240,7 +240,8 @@ def test_auto_pixel_stride_keeps_the_full_resolution_cloud_at_voxel_resolution(p
     frame = _render_depth(model, data, SCENE_CAMERA, 480, 640, (OBSTACLE_GROUP,))
     camera = mujoco_depth_camera(model, SCENE_CAMERA, 480, 640, max_depth=2.5)
     pose = mujoco_camera_pose(data, model.camera(SCENE_CAMERA).id)
-    auto = DepthPointCloud([camera])
+    assert DepthPointCloud([camera]).pixel_strides == {SCENE_CAMERA: 1}  # every pixel unless asked
+    auto = DepthPointCloud([camera], pixel_stride="auto")
     assert auto.pixel_strides == {SCENE_CAMERA: 2}  # fx 515 px: 2 pixels are 9.7 mm apart at 2.5 m
     strided = auto.frame_points(camera.name, frame, world_from_camera=pose)
     full = DepthPointCloud([camera], pixel_stride=1).frame_points(camera.name, frame, world_from_camera=pose)
