@@ -8,12 +8,16 @@ OBS_GOAL = "observation.goal"
 OBS_POINT_CLOUD = "observation.point_cloud"
 # 1 for a real point, 0 for padding; a cloud whose mask is all zero is empty (no guidance).
 OBS_POINT_CLOUD_MASK = "observation.point_cloud_mask"
+# The arm's 7 joint angles (rad): not a network input; full-body guidance (`arm_links`) reads them to
+# place the links along a plan.
+OBS_JOINTS = "observation.joint_positions"
 
 # Raw keys the Gymnasium environment returns, before LeRobot's preprocess_observation.
 ENV_STATE = "agent_pos"
 ENV_GOAL = "goal"
 ENV_POINT_CLOUD = "point_cloud"
 ENV_POINT_CLOUD_MASK = "point_cloud_mask"
+ENV_JOINTS = "joint_positions"
 
 TASK_DESCRIPTION = "Move the end-effector to the target object without touching any obstacle."
 
@@ -24,9 +28,11 @@ __all__ = [
     "OBS_GOAL",
     "OBS_POINT_CLOUD",
     "OBS_POINT_CLOUD_MASK",
+    "OBS_JOINTS",
     "ENV_STATE",
     "ENV_GOAL",
     "ENV_POINT_CLOUD",
     "ENV_POINT_CLOUD_MASK",
+    "ENV_JOINTS",
     "TASK_DESCRIPTION",
 ]

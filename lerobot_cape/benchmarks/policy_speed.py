@@ -33,6 +33,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot_cape.constants import (
     ACTION,
     OBS_GOAL,
+    OBS_JOINTS,
     OBS_POINT_CLOUD,
     OBS_POINT_CLOUD_MASK,
     OBS_STATE,
@@ -42,6 +43,8 @@ from lerobot_cape.evaluation.methods import METHODS
 from lerobot_cape.policy.configuration_cape import CapeConfig
 from lerobot_cape.policy.modeling_cape import CapePolicy
 from lerobot_cape.policy.planning import batched_candidates
+from lerobot_cape.robot.ik import solve_ik
+from lerobot_cape.robot.panda_model import HOME_QPOS
 
 # A workspace like the benchmark's (metres): the action statistics a random network is given.
 _WORKSPACE_LOW = [0.2, -0.4, 0.0] + [-1.0] * 6
@@ -69,11 +72,16 @@ def _observation(points: int) -> dict[str, torch.Tensor]:
     goal = torch.cat([torch.full((1, 3), 0.5), down], dim=1)
     cloud = torch.rand(1, points, 3, generator=generator) * torch.tensor([0.1, 0.4, 0.3])
     cloud += torch.tensor([0.45, -0.2, 0.0])
+    # The arm's joint angles at the start (for `arm_links`): IK of the start's world pose from home.
+    low, high = torch.tensor(_WORKSPACE_LOW), torch.tensor(_WORKSPACE_HIGH)
+    start_world = ((state[0] + 1.0) / 2.0 * (high - low) + low).double().numpy()
+    joints = torch.tensor(solve_ik(start_world, HOME_QPOS).q, dtype=torch.float32).unsqueeze(0)
     return {
         OBS_STATE: state,
         OBS_GOAL: goal,
         OBS_POINT_CLOUD: cloud,
         OBS_POINT_CLOUD_MASK: torch.ones(1, points),
+        OBS_JOINTS: joints,
     }
 
 

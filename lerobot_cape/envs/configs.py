@@ -14,10 +14,12 @@ from lerobot.envs.utils import freeze_after_episode_end
 from lerobot_cape.constants import (
     ACTION,
     ENV_GOAL,
+    ENV_JOINTS,
     ENV_POINT_CLOUD,
     ENV_POINT_CLOUD_MASK,
     ENV_STATE,
     OBS_GOAL,
+    OBS_JOINTS,
     OBS_POINT_CLOUD,
     OBS_POINT_CLOUD_MASK,
     OBS_STATE,
@@ -76,6 +78,7 @@ class PandaClutterEnvConfig(EnvConfig):
             ENV_GOAL: OBS_GOAL,
             ENV_POINT_CLOUD: OBS_POINT_CLOUD,
             ENV_POINT_CLOUD_MASK: OBS_POINT_CLOUD_MASK,
+            ENV_JOINTS: OBS_JOINTS,
         }
     )
 
@@ -110,6 +113,7 @@ class PandaClutterEnvConfig(EnvConfig):
             ENV_GOAL: PolicyFeature(type=FeatureType.STATE, shape=(POSE_DIM,)),
             ENV_POINT_CLOUD: PolicyFeature(type=FeatureType.ENV, shape=(self.point_cloud_size, 3)),
             ENV_POINT_CLOUD_MASK: PolicyFeature(type=FeatureType.ENV, shape=(self.point_cloud_size,)),
+            ENV_JOINTS: PolicyFeature(type=FeatureType.ENV, shape=(7,)),
         }
 
     @property

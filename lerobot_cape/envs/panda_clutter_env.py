@@ -18,7 +18,8 @@ info["min_clearance"]: the smallest signed robot-obstacle distance of the episod
 distance at every control step, the contact depth of any physics step; capped at 0.5 m).
 
 Observations: `agent_pos` (9) TCP pose, `goal` (9) goal TCP pose, `point_cloud` (P, 3) world-frame
-metres and `point_cloud_mask` (P,), 1 = real point, 0 = padding (zero rows after the real ones).
+metres and `point_cloud_mask` (P,), 1 = real point, 0 = padding (zero rows after the real ones),
+`joint_positions` (7) the arm's joint angles (rad; what full-body guidance places the links from).
 - full regime: P points uniform over the exposed surfaces (all but the bottom face on the table) of
   every obstacle, drawn at reset from `np_random` (the obstacles do not move).
 - wrist regime: every control step, the wrist camera's depth image (obstacle geom group only, so
@@ -47,6 +48,7 @@ from gymnasium import spaces
 
 from lerobot_cape.constants import (
     ENV_GOAL,
+    ENV_JOINTS,
     ENV_POINT_CLOUD,
     ENV_POINT_CLOUD_MASK,
     ENV_STATE,
@@ -63,6 +65,8 @@ from lerobot_cape.envs.scenes import N_EPISODES, REGIMES, SCENES, Layout, benchm
 from lerobot_cape.perception import DepthPointCloud, KeepOutBox, RobotBodyFilter, TablePlane
 from lerobot_cape.robot.ik import TcpTargetTracker, TrackedStep
 from lerobot_cape.robot.panda_model import (
+    JOINT_LOWER,
+    JOINT_UPPER,
     TORQUE_LIMIT,
     VELOCITY_LIMIT,
     arm_dof_indices,
@@ -201,6 +205,8 @@ class PandaClutterEnv(gym.Env):
                     dtype=np.float32,
                 ),
                 ENV_POINT_CLOUD_MASK: spaces.Box(0.0, 1.0, shape=(p,), dtype=np.float32),
+                ENV_JOINTS: spaces.Box(JOINT_LOWER.astype(np.float32), JOINT_UPPER.astype(np.float32),
+                                       dtype=np.float32),
             }
         )
         self.action_space = spaces.Box(_ACTION_LOW, _ACTION_HIGH, dtype=np.float32)
@@ -312,6 +318,7 @@ class PandaClutterEnv(gym.Env):
             ENV_GOAL: np.asarray(self.layout.goal_pose, dtype=np.float32),
             ENV_POINT_CLOUD: cloud,
             ENV_POINT_CLOUD_MASK: mask,
+            ENV_JOINTS: self.data.qpos[self._qpos_indices].astype(np.float32),
         }
 
     def _info(self, ik_unreachable: bool = False, limited: dict[str, bool] | None = None) -> dict:

@@ -21,14 +21,21 @@ PAPER_INFERENCE: dict = {"collision_geometry": "sphere", "safety_margin": 0.06, 
 # Chosen on validation layouts (20 episodes per cell, the default run's checkpoint): CAPE SR Env1 0.70,
 # Env4 1.00, Env3 1.00 against the paper's settings' 0.00 / 0.40 / 0.60 (the hand's spheres alone:
 # 0.35 / 0.90; the check and best-of-4 with the paper's sphere: 0.05 / 0.60).
+# The arm's links 2-6 join the cost and the check (full-body guidance, `arm_links`): on validation Env1
+# (100 episodes, the full run's checkpoint) 14 of CAPE's 16 collisions were the links' alone; with them
+# CAPE's SR went 0.84 -> 0.94 (link margin 0.015 m; 0.88 at 0, 0.92 at 0.03), Env3 and Env4 stayed 1.00.
 EXTENDED_INFERENCE: dict = {"collision_geometry": "hand_wrist", "safety_margin": 0.03, "plan_candidates": 4,
-                            "prior_check": True}
+                            "prior_check": True, "arm_links": True, "arm_margin": 0.015}
 # Under a wrist camera the cloud is partial, and the tight hand spheres let plans fly low over obstacles
 # seen late: on validation (Env3 wrist, 20 episodes) hand_wrist gave 0.55, the paper's sphere 0.85, a
 # front camera added to the same cloud 1.00. Adding the paper's sphere at the TCP with its 0.06 m margin
 # restores 0.85 there; in the full regime it would close the hand-sized gaps of Env1 (0.9 -> 0.6 on 10
 # validation episodes), so it applies to the limited regime only.
 LIMITED_REGIME_INFERENCE: dict = {"collision_geometry": "hand_wrist_sphere", "safety_margin": 0.06}
+# The links stay out of the limited regime's cost: on validation Env3 wrist (100 episodes) every outcome
+# was the same with and without them (0.90 SR; all 9 collisions the hand's), at +2-3 ms per refinement,
+# and the wrist camera rarely sees where the links pass.
+FULL_REGIME_ONLY: tuple[str, ...] = ("arm_links", "arm_margin")
 
 # LeRobot's own Diffusion Policy (`lerobot-train --policy.type=diffusion`, its own checkpoint), run as policy
 # type `cape_dp_guidance`: with the collision guidance (the paper's DP+Guidance) and without it (plain DP).
@@ -52,11 +59,14 @@ METHODS: dict[str, dict] = {
 
 
 def method_settings(method: str, task: str) -> dict:
-    """A row's settings on one env task: the extended rows use the limited regime's geometry on wrist tasks."""
+    """A row's settings on one env task: the extended rows use the limited regime's geometry (and no arm
+    links) on wrist tasks."""
     settings = dict(METHODS[method])
     extended = all(settings.get(k) == v for k, v in EXTENDED_INFERENCE.items())
     if extended and task.endswith("_wrist"):
         settings.update(LIMITED_REGIME_INFERENCE)
+        for key in FULL_REGIME_ONLY:
+            del settings[key]
     return settings
 
 

@@ -3,7 +3,9 @@
 The end-effector is a set of spheres fixed in the tool (TCP) frame: the paper's single sphere of radius
 r_eef at the TCP, or `HAND_SPHERES`, which cover the Panda hand and its fingers and are placed by each
 waypoint's 6-D rotation, so that guidance can also turn the hand; "hand_wrist_sphere" adds the paper's
-sphere to the hand and wrist spheres, for a partial (wrist-camera) cloud.
+sphere to the hand and wrist spheres, for a partial (wrist-camera) cloud. With `arm_links` the arm's links
+join the cost too (full-body guidance): spheres over links 2-6, placed along the plan from the
+observation's joint angles as the env's tracker would move them (`ArmLinkSpheres`).
 """
 
 from __future__ import annotations
@@ -13,7 +15,10 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
+from lerobot_cape.constants import OBS_JOINTS
 from lerobot_cape.policy.diffusion import PointCloud
+from lerobot_cape.policy.trajectory import linear_interpolate
+from lerobot_cape.robot.arm_path import ArmPathPredictor
 from lerobot_cape.rotations import rot6d_to_matrix_torch
 
 # The Panda hand in the TCP frame (z along the fingers towards their tips, y across the fingers; the
@@ -81,6 +86,52 @@ def nearest_obstacle_distance(centres: Tensor, point_cloud: PointCloud) -> Tenso
     return torch.where(empty, torch.full_like(nearest, torch.inf), nearest)
 
 
+class ArmLinkSpheres:
+    """The arm's link spheres along whole plans, first order in the waypoint positions.
+
+    `robot.arm_path.ArmPathPredictor` walks each plan from the observation's joint angles
+    (`PointCloud.arm_joints`) and gives every link sphere's centre at every waypoint with the 3x3 map from
+    the waypoint's position to it; the centres of a nearby plan are that prediction moved by the maps, so
+    the cost's gradient turns a link's collision into a step of the waypoint (the tracker then moves the
+    link away). A prediction is kept with the cloud (`PointCloud.arm_paths`) and made again for a plan
+    once one of its waypoints has moved more than `trust_radius` (m) from the plan it was made for: a
+    1 cm move of a waypoint is predicted within 0.5 mm by the maps. Only the first `waypoints` waypoints
+    get links: they are what the arm reaches before the next few re-plans, which predict again from
+    the joint angles then (a prediction costs ~90 us per waypoint of Python and MuJoCo calls).
+    """
+
+    def __init__(self, waypoints: int = 12, trust_radius: float = 0.03):
+        self.predictor = ArmPathPredictor()
+        self.radii = torch.as_tensor(self.predictor.radii, dtype=torch.float32)
+        self.waypoints = waypoints
+        self.trust_radius = trust_radius
+
+    def centres(self, poses: Tensor, point_cloud: PointCloud) -> Tensor:
+        """(B, N, 9) world poses of whole plans (waypoint 0: now) -> (B, L, S, 3) link sphere centres (m) at
+        their first L = min(N, `waypoints`) waypoints."""
+        joints = point_cloud.arm_joints
+        if joints is None or joints.shape != (poses.shape[0], 7):
+            got = "none" if joints is None else f"shape {tuple(joints.shape)}"
+            raise ValueError(f"{OBS_JOINTS}: expected the arm's joint angles ({poses.shape[0]}, 7) for the arm "
+                             f"links' guidance (arm_links), got {got}")
+        poses = poses[:, : self.waypoints]
+        positions = poses[..., :3]
+        key = tuple(poses.shape)
+        if key not in point_cloud.arm_paths:
+            spheres = len(self.radii)
+            point_cloud.arm_paths[key] = (torch.full_like(positions, torch.inf),
+                                          positions.new_zeros(*positions.shape[:2], spheres, 3),
+                                          positions.new_zeros(*positions.shape[:2], spheres, 3, 3))
+        anchor, centres, maps = point_cloud.arm_paths[key]
+        stale = torch.linalg.vector_norm(positions.detach() - anchor, dim=-1).amax(dim=1) > self.trust_radius
+        for row in stale.nonzero().flatten().tolist():
+            path = self.predictor.predict(joints[row].cpu().double().numpy(), poses[row].detach().cpu().double().numpy())
+            anchor[row] = positions[row].detach()
+            centres[row] = torch.as_tensor(path.centres, dtype=poses.dtype)
+            maps[row] = torch.as_tensor(path.position_maps, dtype=poses.dtype)
+        return centres + torch.einsum("bnsij,bnj->bnsi", maps, positions - anchor)
+
+
 class SphereCollisionCost:
     """L_guidance of the paper: sum over waypoints (and spheres) of max(0, r + epsilon - d(c)).
 
@@ -95,6 +146,9 @@ class SphereCollisionCost:
             differentiably, so that the gradient reaches the normalised trajectory.
         poses_in_world: the same for the whole pose (B, N, 9); needed by the "hand" geometry only.
         geometry: "sphere" (the paper's) or "hand" (`HAND_SPHERES`, turned by the waypoint's rotation).
+        arm_links: add the arm's links 2-6 (`ArmLinkSpheres`; needs `poses_in_world` and the cloud's
+            `arm_joints`).
+        arm_margin: epsilon (m) of the link spheres.
     """
 
     def __init__(
@@ -104,10 +158,14 @@ class SphereCollisionCost:
         positions_in_metres: Callable[[Tensor], Tensor],
         poses_in_world: Callable[[Tensor], Tensor] | None = None,
         geometry: str = "sphere",
+        arm_links: bool = False,
+        arm_margin: float = 0.015,
     ):
         self.offsets, self.radii = end_effector_spheres(geometry, sphere_radius)
-        if geometry != "sphere" and poses_in_world is None:
-            raise ValueError(f"poses_in_world: expected a callable for geometry {geometry!r}, got None")
+        if (geometry != "sphere" or arm_links) and poses_in_world is None:
+            raise ValueError(f"poses_in_world: expected a callable for geometry {geometry!r} or arm_links, got None")
+        self.arm = ArmLinkSpheres() if arm_links else None
+        self.arm_margin = arm_margin
         self.geometry = geometry
         self.clearance = sphere_radius + safety_margin
         self.safety_margin = safety_margin
@@ -120,8 +178,12 @@ class SphereCollisionCost:
             positions = self.positions_in_metres(tau)
             if point_cloud.points.shape[1] == 0:
                 return positions.sum(dim=(1, 2)) * 0.0
-            return torch.relu(self.clearance - nearest_obstacle_distance(positions, point_cloud)).sum(dim=-1)
-        return self.penetration(self.poses_in_world(tau), point_cloud, self.safety_margin).sum(dim=(1, 2))
+            cost = torch.relu(self.clearance - nearest_obstacle_distance(positions, point_cloud)).sum(dim=-1)
+        else:
+            cost = self.penetration(self.poses_in_world(tau), point_cloud, self.safety_margin).sum(dim=(1, 2))
+        if self.arm is None or not point_cloud.mask.any():
+            return cost
+        return cost + self.arm_penetration(self.poses_in_world(tau), point_cloud, self.arm_margin).sum(dim=(1, 2))
 
     def penetration(self, poses: Tensor, point_cloud: PointCloud, margin: float) -> Tensor:
         """(B, M, 9) world poses -> (B, M, S): how far (m) each sphere, grown by `margin`, enters the cloud."""
@@ -130,3 +192,18 @@ class SphereCollisionCost:
         distance = nearest_obstacle_distance(centres.reshape(batch, count * spheres, 3), point_cloud)
         radii = self.radii.to(poses.dtype) + margin
         return torch.relu(radii - distance.view(batch, count, spheres))
+
+    def arm_penetration(self, plans: Tensor, point_cloud: PointCloud, margin: float,
+                        segments: int | None = None, points_per_segment: int = 1) -> Tensor:
+        """(B, N, 9) whole plans (world) -> (B, M, S) how far each link sphere, grown by `margin`, enters the
+        cloud: at the waypoints that have links (`ArmLinkSpheres.waypoints`), or at `points_per_segment`
+        samples per segment along the first `segments` of them (the centres interpolated between
+        waypoints, as the check samples the hand's)."""
+        centres = self.arm.centres(plans, point_cloud)
+        batch, count, spheres, _ = centres.shape
+        if segments is not None:
+            segments = min(segments, count - 1)
+            samples = segments * points_per_segment + 1
+            centres = linear_interpolate(centres[:, : segments + 1].flatten(2), samples).view(batch, samples, spheres, 3)
+        distance = nearest_obstacle_distance(centres.flatten(1, 2), point_cloud).view(batch, -1, spheres)
+        return torch.relu(self.arm.radii.to(plans.dtype) + margin - distance)

@@ -137,6 +137,16 @@ class CapeConfig(PreTrainedConfig):
             no point in the first cloud, in 4 under 45 points at the collision step); the sphere's
             clearance below the fingers keeps the hand higher (mean TCP height over the first 10 steps
             0.227 m with the sphere, 0.174 m with the hand's spheres), clear of what is not yet seen. `safety_margin` is added to every sphere.
+        arm_links: full-body guidance (beyond the paper, whose Conclusion leaves it open): the arm's links
+            2-6 join the cost and the check as spheres (`collision_cost.ArmLinkSpheres`), placed along the
+            plan from the arm's joint angles, which the batch must then carry as `observation.joint_positions`
+            (B, 7) rad (the benchmark env provides them). On validation Env1 14 of CAPE's 16 collisions were
+            the links' alone (links 3-5 in 13), which no end-effector geometry sees. False (default): the
+            paper's end-effector-only cost.
+        arm_margin: epsilon (m) of the link spheres in the cost (`safety_margin` is the end-effector's).
+            The spheres already reach up to 2.4 cm beyond the links' hulls. On validation Env1 (100
+            episodes, the full run's checkpoint) CAPE's SR was 0.88 at 0, 0.94 at 0.015 (default) and
+            0.92 at 0.03, where 6 episodes stalled (not completed) before gaps the spheres could not pass.
         guide_rotation: with a "hand" geometry, whether guidance also turns the hand (the cost's gradient
             w.r.t. the waypoints' 6-D rotation); False moves positions only, as the paper's sphere does.
         plan_candidates: K plans from Gaussian noise drawn in one batched network call whenever a planner
@@ -205,6 +215,8 @@ class CapeConfig(PreTrainedConfig):
     safety_margin: float = 0.06
     workspace_margin: float = 0.05
     collision_geometry: str = "sphere"
+    arm_links: bool = False
+    arm_margin: float = 0.015
     guide_rotation: bool = True
     plan_candidates: int = 1
     prior_check: bool = False
@@ -255,6 +267,10 @@ class CapeConfig(PreTrainedConfig):
             raise ValueError(
                 f"collision_geometry: expected one of {COLLISION_GEOMETRIES}, got {self.collision_geometry!r}"
             )
+        if not isinstance(self.arm_links, bool):
+            raise ValueError(f"arm_links: expected true or false, got {self.arm_links!r}")
+        if not self.arm_margin >= 0:
+            raise ValueError(f"arm_margin: expected a margin >= 0 m, got {self.arm_margin!r}")
         for name in ("plan_candidates", "escalation_candidates", "prior_check_waypoints",
                      "prior_check_points_per_segment"):
             value = getattr(self, name)

@@ -93,12 +93,16 @@ class PointCloud:
     """Obstacle points in metres, world frame, with a mask of the real ones (padding rows are ignored).
 
     `index` answers nearest-point queries; it is built on first use and kept with the cloud, so every
-    query against one observation shares it.
+    query against one observation shares it. `arm_joints` are the arm's joint angles at the same
+    observation, for full-body guidance; `arm_paths` keeps its link spheres along the plans it was asked
+    about (`collision_cost.ArmLinkSpheres`), shared like the index.
     """
 
     points: Tensor  # (B, P, 3)
     mask: Tensor  # (B, P) bool
     index: NearestPointIndex | None = field(default=None, repr=False, compare=False)
+    arm_joints: Tensor | None = None  # (B, 7) rad
+    arm_paths: dict = field(default_factory=dict, repr=False, compare=False)
 
     def nearest_index(self) -> NearestPointIndex:
         if self.index is None:
@@ -126,7 +130,8 @@ def guidance_gradient(mu: Tensor, cost: GuidanceCost, point_cloud: PointCloud) -
         tau = mu.detach().clone().requires_grad_(True)
         # Tensors made under inference mode cannot be saved for backward: work on copies.
         cloud = PointCloud(points=point_cloud.points.clone(), mask=point_cloud.mask.clone(),
-                           index=point_cloud.nearest_index())
+                           index=point_cloud.nearest_index(), arm_joints=point_cloud.arm_joints,
+                           arm_paths=point_cloud.arm_paths)
         (gradient,) = torch.autograd.grad(cost(tau, cloud).sum(), tau)
     return gradient
 

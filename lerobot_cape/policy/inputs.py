@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from lerobot_cape.constants import OBS_GOAL, OBS_POINT_CLOUD, OBS_POINT_CLOUD_MASK, OBS_STATE
+from lerobot_cape.constants import OBS_GOAL, OBS_JOINTS, OBS_POINT_CLOUD, OBS_POINT_CLOUD_MASK, OBS_STATE
 from lerobot_cape.rotations import degenerate_rot6d
 
 # Components of two poses closer than this (in world units) count as equal.
@@ -63,6 +63,16 @@ def validate_observation(batch: dict, pose_dim: int) -> tuple[Tensor, Tensor, Te
     _require_finite(OBS_GOAL, goal)
     _require_finite(OBS_POINT_CLOUD, cloud)
     return state, goal, cloud, mask
+
+
+def validate_joints(batch: dict, batch_size: int) -> Tensor:
+    """The arm's joint angles (B, 7) that full-body guidance (`arm_links`) needs, checked."""
+    joints = _require_tensor(batch, OBS_JOINTS, f"({batch_size}, 7)")
+    if tuple(joints.shape) != (batch_size, 7):
+        raise ValueError(f"{OBS_JOINTS}: expected shape ({batch_size}, 7) (the Panda's joint angles, rad), "
+                         f"got {tuple(joints.shape)}")
+    _require_finite(OBS_JOINTS, joints)
+    return joints
 
 
 def validate_goal_differs_from_start(start_world: Tensor, goal_world: Tensor) -> None:

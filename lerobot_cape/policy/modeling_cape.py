@@ -24,6 +24,7 @@ from lerobot_cape.policy.inputs import (
     validate_goal_differs_from_start,
     validate_goal_in_workspace,
     validate_goal_rotation,
+    validate_joints,
     validate_observation,
 )
 from lerobot_cape.policy.planning import (
@@ -188,7 +189,8 @@ class CapePolicy(PreTrainedPolicy):
         else:
             history.append(state)
         context = TaskContext(start=state, goal=goal, history=torch.stack(list(history), dim=1))
-        return context, PointCloud(points=cloud, mask=mask)
+        joints = validate_joints(batch, len(state)).to(dtype) if self.config.arm_links else None
+        return context, PointCloud(points=cloud, mask=mask, arm_joints=joints)
 
     def generate_model_card(
         self,
@@ -238,6 +240,7 @@ class CapePolicy(PreTrainedPolicy):
             f"| collision sphere radius | {c.sphere_radius} m |\n"
             f"| safety margin | {c.safety_margin} m |\n"
             f"| collision geometry | `{c.collision_geometry}` |\n"
+            f"| arm links in the cost | {c.arm_links} (margin {c.arm_margin} m) |\n"
             f"| plans from noise, best of K | {c.plan_candidates} |\n"
             f"| prior-quality check | {_check_summary(c)} |\n"
             f"\nGuidance convention: {_guidance_convention(c)}\n"
@@ -316,7 +319,8 @@ class CapeModel(nn.Module):
             self.action_max.copy_(torch.as_tensor(dataset_stats[ACTION]["max"], dtype=torch.float32).flatten())
         self.collision_cost = SphereCollisionCost(
             config.sphere_radius, config.safety_margin, positions_in_metres=self.positions_in_metres,
-            poses_in_world=self.unnormalize, geometry=config.collision_geometry,
+            poses_in_world=self.unnormalize, geometry=config.collision_geometry, arm_links=config.arm_links,
+            arm_margin=config.arm_margin,
         )
 
     @property

@@ -91,8 +91,10 @@ def prior_seeded_refinement(
 
 def repeat_cloud(point_cloud: PointCloud, k: int) -> PointCloud:
     """Each environment's cloud repeated k times (rows b*k .. b*k+k-1)."""
+    joints = point_cloud.arm_joints
     return PointCloud(point_cloud.points.repeat_interleave(k, dim=0), point_cloud.mask.repeat_interleave(k, dim=0),
-                      index=point_cloud.nearest_index().repeated(k))
+                      index=point_cloud.nearest_index().repeated(k),
+                      arm_joints=None if joints is None else joints.repeat_interleave(k, dim=0))
 
 
 def repeat_candidates(context: TaskContext, point_cloud: PointCloud, k: int) -> tuple[TaskContext, PointCloud]:
@@ -132,10 +134,20 @@ class PriorQualityCheck:
         poses = self.poses_in_world(tau[:, : segments + 1])
         return linear_interpolate(poses, segments * self.points_per_segment + 1)
 
+    def penetration(self, tau: Tensor, point_cloud: PointCloud, segments: int) -> list[Tensor]:
+        """(B, M, S) overlaps (m) of the end-effector's spheres at the M samples along the first `segments`
+        segments, and with `arm_links` those of the link spheres along the segments that have links."""
+        samples = self.along_segments(tau, segments)
+        overlaps = [self.cost.penetration(samples, point_cloud, self.margin)]
+        if self.cost.arm is not None:
+            overlaps.append(self.cost.arm_penetration(self.poses_in_world(tau), point_cloud, self.margin, segments,
+                                                      self.points_per_segment))
+        return overlaps
+
     def prefix_penetration(self, tau: Tensor, point_cloud: PointCloud) -> Tensor:
         """(B,) the deepest overlap (m) of the spheres with the cloud along the checked prefix."""
-        samples = self.along_segments(tau, min(self.waypoints, tau.shape[1] - 1))
-        return self.cost.penetration(samples, point_cloud, self.margin).amax(dim=(1, 2))
+        overlaps = self.penetration(tau, point_cloud, min(self.waypoints, tau.shape[1] - 1))
+        return torch.stack([overlap.amax(dim=(1, 2)) for overlap in overlaps]).amax(dim=0)
 
     def fires(self, tau: Tensor, point_cloud: PointCloud) -> Tensor:
         """(B,) True where the plan's next prefix is still in collision."""
@@ -143,8 +155,7 @@ class PriorQualityCheck:
 
     def plan_cost(self, tau: Tensor, point_cloud: PointCloud) -> Tensor:
         """(B,) overlap (m) summed over samples along the whole plan: the candidates' ranking cost."""
-        samples = self.along_segments(tau, tau.shape[1] - 1)
-        return self.cost.penetration(samples, point_cloud, self.margin).sum(dim=(1, 2))
+        return sum(overlap.sum(dim=(1, 2)) for overlap in self.penetration(tau, point_cloud, tau.shape[1] - 1))
 
     def path_length(self, tau: Tensor) -> Tensor:
         """(B,) length (m) of the plan's polyline of positions."""

@@ -56,6 +56,7 @@ def test_observation_has_the_contract_keys_shapes_and_the_goal_of_the_layout():
     assert (info["layout"], info["initial_pose"]) == (1, 2)
     assert np.allclose(observation["goal"], env.layout.goal_pose, atol=1e-6)
     assert np.allclose(observation["agent_pos"], env.layout.initial_poses[2].tcp_pose, atol=1e-4)
+    assert np.allclose(observation["joint_positions"], env.layout.initial_poses[2].qpos, atol=1e-6)
     assert info["outcome"] == "running" and not info["collision"] and info["min_clearance"] > 0
     assert observation in env.observation_space
     again, _ = env.reset(seed=7)

@@ -110,5 +110,9 @@ def test_extended_rows_use_the_limited_regime_geometry_on_wrist_cells_and_the_pa
         assert settings[(method, "medium_full")]["collision_geometry"] == "hand_wrist"
         assert settings[(method, "medium_wrist")]["collision_geometry"] == "hand_wrist_sphere"
         assert settings[(method, "medium_wrist")]["safety_margin"] == 0.06
+        # The arm's links guide the full regime only (the wrist regime's settings leave them out).
+        assert settings[(method, "medium_full")]["arm_links"] is True
+        assert "arm_links" not in settings[(method, "medium_wrist")]
+        assert "arm_margin" not in settings[(method, "medium_wrist")]
     for task in ("medium_full", "medium_wrist"):
         assert settings[("CAPE (paper)", task)] == METHODS["CAPE (paper)"]
