@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 from collections import defaultdict
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -17,14 +18,16 @@ from lerobot_cape.evaluation.methods import METHODS, PAPER_TABLE, TABLE_CELLS
 PLAN_TIMING = ("first_plan_ms", "replan_ms", "replan_median_ms", "plans_per_episode")
 
 
-def load_records(results_dir: Path, inference: dict | None = None) -> list[dict]:
-    """Every episode record in `results_dir`; with `inference`, only those run with these shared settings
-    (an earlier run into the same folder with other settings is left out)."""
+def load_records(results_dir: Path, job_names: Iterable[str] | None = None) -> list[dict]:
+    """The episode records in `results_dir`; with `job_names`, only those jobs' (a job's name spells out all
+    its settings, so an earlier run into the same folder with other settings, whose files stay there to be
+    resumed, is left out of this run's tables)."""
+    episodes = results_dir / "episodes"
+    paths = sorted(episodes.glob("*.jsonl")) if job_names is None else [episodes / f"{n}.jsonl" for n in job_names]
     records = []
-    for path in sorted((results_dir / "episodes").glob("*.jsonl")):
-        records += [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    if inference is not None:
-        records = [r for r in records if r.get("inference", {}) == inference]
+    for path in paths:
+        if path.exists():
+            records += [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     return records
 
 
@@ -310,10 +313,11 @@ def plot_trajectories_3d(records: list[dict], path: Path, task: str, seed: int) 
     return True
 
 
-def write_report(results_dir: Path, run_info: dict) -> str:
-    """Writes results.json, results.md and the plots; returns the Markdown."""
+def write_report(results_dir: Path, run_info: dict, job_names: Iterable[str] | None = None) -> str:
+    """Writes results.json, results.md and the plots from the records of `job_names` (None: every record in
+    the folder); returns the Markdown."""
     figure = run_info.get("trajectory_figure")
-    records = [r for r in load_records(results_dir, run_info.get("settings", {}).get("inference", {}))
+    records = [r for r in load_records(results_dir, job_names)
                if r["study"] != "trajectories" or (figure and (r["task"], r["seed"]) == (figure["task"], figure["seed"]))]
     table = table_one(records)
     markdown = ["# CAPE reproduction: results", "", "## Table I", "", table_one_markdown(table),

@@ -348,16 +348,20 @@ def main(argv: list[str] | None = None) -> None:
         print("[eval] no DP checkpoint (--dp-policy-path): the DP rows are left out", flush=True)
         jobs = [j for j in jobs if j.overrides.get("planner") not in DIFFUSION_POLICY_PLANNERS]
     evaluate(jobs, config, args.out, policy_path, args.workers, dp_policy_path)
+    # This run's jobs only: the folder may keep an earlier run's files with other settings (to resume them).
+    job_names = [job.name for job in jobs]
     figure = config.get("trajectory_figure")
     if figure:
         figure_seed, why = figure["seed"], "set in the config"
         if figure_seed == FIGURE_AUTO:
             from lerobot_cape.evaluation.report import load_records
 
-            records = load_records(args.out, config.get("inference", {}))
+            records = load_records(args.out, job_names)
             figure_seed, why = choose_figure_episode(records, figure["task"])
         print(f"[eval] trajectory figure: {figure['task']} episode {figure_seed}, {why}", flush=True)
-        evaluate(figure_jobs(config, figure_seed), config, args.out, policy_path, args.workers)
+        figure_runs = figure_jobs(config, figure_seed)
+        evaluate(figure_runs, config, args.out, policy_path, args.workers)
+        job_names += [job.name for job in figure_runs]
     clock.record("eval_s", stage_started, accumulate=True)
 
     from lerobot_cape.evaluation.report import write_report
@@ -378,7 +382,7 @@ def main(argv: list[str] | None = None) -> None:
     }
     if figure:
         run_info["trajectory_figure"] = {"task": figure["task"], "seed": figure_seed}
-    print(write_report(args.out, run_info))
+    print(write_report(args.out, run_info, job_names))
     print(f"[cape-reproduce] results in {args.out.resolve()} (results.md, results.json, *.png, videos/)")
 
 

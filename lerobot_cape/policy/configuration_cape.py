@@ -144,7 +144,7 @@ class CapeConfig(PreTrainedConfig):
             the links' alone (links 3-5 in 13), which no end-effector geometry sees. False (default): the
             paper's end-effector-only cost.
         arm_margin: epsilon (m) of the link spheres in the cost (`safety_margin` is the end-effector's).
-            The spheres already reach up to 2.4 cm beyond the links' hulls. On validation Env1 (100
+            The spheres' radii (up to 0.079 m) exceed the hulls' half thickness (0.055 m). On validation Env1 (100
             episodes, the full run's checkpoint) CAPE's SR was 0.88 at 0, 0.94 at 0.015 (default) and
             0.92 at 0.03, where 6 episodes stalled (not completed) before gaps the spheres could not pass.
         guide_rotation: with a "hand" geometry, whether guidance also turns the hand (the cost's gradient
