@@ -2,8 +2,9 @@
 
 The policy needs, every control step: the current end-effector pose (9-D: position in metres +
 6-D rotation, world frame), the goal pose, and the obstacle point cloud in the world frame (for
-example back-projected from an RGB-D camera, robot and table removed). It returns the next
-end-effector target pose, which your controller (IK + joint servos) tracks.
+example back-projected from an RGB-D camera, robot and table removed), and, when the checkpoint
+guides the arm's links too (`arm_links`, as `cape-reproduce` trains it), the Panda's 7 joint angles.
+It returns the next end-effector target pose, which your controller (IK + joint servos) tracks.
 
 Here the "robot" is the bundled MuJoCo Panda and the "camera" is its obstacle cloud, but nothing
 below uses LeRobot's rollout or the env's observation format: swap in your own state, goal and cloud.
@@ -19,7 +20,7 @@ import numpy as np
 import torch
 from lerobot.policies.factory import make_pre_post_processors
 
-from lerobot_cape.constants import OBS_GOAL, OBS_POINT_CLOUD, OBS_POINT_CLOUD_MASK, OBS_STATE
+from lerobot_cape.constants import OBS_GOAL, OBS_JOINTS, OBS_POINT_CLOUD, OBS_POINT_CLOUD_MASK, OBS_STATE
 from lerobot_cape.envs.panda_clutter_env import PandaClutterEnv
 from lerobot_cape.policy.modeling_cape import CapePolicy
 
@@ -61,6 +62,7 @@ def main() -> None:
             OBS_GOAL: torch.from_numpy(goal).float(),
             OBS_POINT_CLOUD: torch.from_numpy(cloud),
             OBS_POINT_CLOUD_MASK: torch.from_numpy(mask),
+            OBS_JOINTS: torch.from_numpy(observation["joint_positions"]).float(),  # read with arm_links only
         })
         with torch.inference_mode():
             target = postprocessor(policy.select_action(batch))[0].numpy()  # 9-D pose, metres
