@@ -305,7 +305,7 @@ def plot_trajectories_3d(records: list[dict], path: Path, task: str, seed: int) 
         ax3d.set_box_aspect(high - low)
         # `plans` holds the plan in force after every step; the planner made first plan + refinements of them.
         planned = len(r["first_plan_s"]) + len(r["refinement_s"])
-        ax3d.set_title(f"{method} on {task} episode {seed}: {r['outcome']} ({planned} plans)")
+        ax3d.set_title(f"{method} on {task} episode {seed}: {r['outcome']} ({planned} plan{'s' if planned != 1 else ''})")
         ax3d.legend(loc="upper left", fontsize=8)
         top.set(xlim=(low[0], high[0]), ylim=(low[1], high[1]), xlabel="x [m]", ylabel="y [m]", aspect="equal")
         top.set_title("top view (obstacles darker = taller; plans dark -> yellow over time)", fontsize=9)
