@@ -65,8 +65,15 @@ def sphere_centres(poses: Tensor, offsets: Tensor) -> Tensor:
     return positions + torch.einsum("...ij,sj->...si", rotations, offsets.to(poses.dtype))
 
 
-def nearest_obstacle_distance(centres: Tensor, point_cloud: PointCloud) -> Tensor:
+_BOUND_SLACK = 1e-6  # m, far above float32 rounding of distances under a metre (~1e-7 m)
+
+
+def nearest_obstacle_distance(centres: Tensor, point_cloud: PointCloud, within: float | None = None) -> Tensor:
     """(B, M, 3) points -> (B, M) distance to the nearest real cloud point (inf for an empty cloud).
+
+    With `within` (m), distances beyond `within` may come back as inf: what a cost max(0, r - d) with
+    r <= within needs, found faster (the nearest-point search stops there). The search bound has a
+    micrometre of slack over `within`, so every distance the cost can see is the float32 one it was.
 
     The paper uses PyTorch3D's Chamfer distance; the cloud's nearest-point index (k-d trees on the CPU,
     `lerobot_cape.policy.nearest`) does the same one-sided nearest neighbour without the dependency. The
@@ -78,9 +85,12 @@ def nearest_obstacle_distance(centres: Tensor, point_cloud: PointCloud) -> Tenso
         return centres[..., 0] * 0.0 + torch.inf
     points = point_cloud.points.to(centres.dtype)
     with torch.no_grad():
-        nearest_index = point_cloud.nearest_index().query(centres).to(points.device)
-    nearest_point = points.gather(1, nearest_index.unsqueeze(-1).expand(-1, -1, 3))
+        bound = None if within is None else within + _BOUND_SLACK
+        nearest_index = point_cloud.nearest_index().query(centres, bound).to(points.device)
+    beyond = nearest_index < 0
+    nearest_point = points.gather(1, nearest_index.clamp(min=0).unsqueeze(-1).expand(-1, -1, 3))
     nearest = torch.linalg.vector_norm(centres - nearest_point, dim=-1)
+    nearest = torch.where(beyond, torch.full_like(nearest, torch.inf), nearest)
     # A point with no real point in the cloud (all masked) is infinitely far: no cost.
     empty = ~point_cloud.mask.any(dim=1, keepdim=True)
     return torch.where(empty, torch.full_like(nearest, torch.inf), nearest)
@@ -178,7 +188,8 @@ class SphereCollisionCost:
             positions = self.positions_in_metres(tau)
             if point_cloud.points.shape[1] == 0:
                 return positions.sum(dim=(1, 2)) * 0.0
-            cost = torch.relu(self.clearance - nearest_obstacle_distance(positions, point_cloud)).sum(dim=-1)
+            distance = nearest_obstacle_distance(positions, point_cloud, within=self.clearance)
+            cost = torch.relu(self.clearance - distance).sum(dim=-1)
         else:
             cost = self.penetration(self.poses_in_world(tau), point_cloud, self.safety_margin).sum(dim=(1, 2))
         if self.arm is None or not point_cloud.mask.any():
@@ -189,8 +200,9 @@ class SphereCollisionCost:
         """(B, M, 9) world poses -> (B, M, S): how far (m) each sphere, grown by `margin`, enters the cloud."""
         centres = sphere_centres(poses, self.offsets)
         batch, count, spheres, _ = centres.shape
-        distance = nearest_obstacle_distance(centres.reshape(batch, count * spheres, 3), point_cloud)
         radii = self.radii.to(poses.dtype) + margin
+        distance = nearest_obstacle_distance(centres.reshape(batch, count * spheres, 3), point_cloud,
+                                             within=float(radii.max()))
         return torch.relu(radii - distance.view(batch, count, spheres))
 
     def arm_penetration(self, plans: Tensor, point_cloud: PointCloud, margin: float,
@@ -205,5 +217,6 @@ class SphereCollisionCost:
             segments = min(segments, count - 1)
             samples = segments * points_per_segment + 1
             centres = linear_interpolate(centres[:, : segments + 1].flatten(2), samples).view(batch, samples, spheres, 3)
-        distance = nearest_obstacle_distance(centres.flatten(1, 2), point_cloud).view(batch, -1, spheres)
-        return torch.relu(self.arm.radii.to(plans.dtype) + margin - distance)
+        radii = self.arm.radii.to(plans.dtype) + margin
+        distance = nearest_obstacle_distance(centres.flatten(1, 2), point_cloud, within=float(radii.max()))
+        return torch.relu(radii - distance.view(batch, -1, spheres))

@@ -5,8 +5,9 @@ then shared by every query against that observation: both guided steps of a refi
 check, and the candidates of a batched rung, which repeat the row. Brute force over the (M, P) distance
 matrix (torch.cdist, then argmin) measured 3.0 ms for the 256 sphere centres of a hand-geometry plan
 against 2,048 points and 112 ms for the 4,096 samples that rank four candidates, against 1.1 ms and 6.0 ms
-with the trees (tree build included, one thread, on the loaded 2-core machine). On other devices the
-brute force stays: there it is one batched kernel.
+with the trees (tree build included, one thread, on the loaded 2-core machine). The cost only needs points
+closer than a sphere's reach, so its queries pass that bound (`within`) and the trees stop there. On
+other devices the brute force stays: there it is one batched kernel.
 """
 
 from __future__ import annotations
@@ -41,22 +42,31 @@ class NearestPointIndex:
                 self._trees[row] = (cKDTree(self._points[row].cpu().numpy()[real].astype(np.float64)), real)
         return self._trees[row]
 
-    def query(self, centres: Tensor) -> Tensor:
-        """(B, M, 3) query points -> (B, M) index into each row of the nearest real point (0 in a row with none)."""
+    def query(self, centres: Tensor, within: float | None = None) -> Tensor:
+        """(B, M, 3) query points -> (B, M) index into each row of the nearest real point (0 in a row with none).
+
+        With `within` (m), a query whose nearest real point is not closer than that gets -1 instead: the
+        trees then prune every branch beyond it, which is most of them for a cost that is zero there.
+        """
         if len(self._rows) != centres.shape[0]:
             raise ValueError(f"centres: expected {len(self._rows)} rows (one per cloud row), got {centres.shape[0]}")
         if self._points.device.type != "cpu":
             points = self._points[torch.as_tensor(self._rows, device=self._points.device)].to(centres.dtype)
             mask = self._mask[torch.as_tensor(self._rows, device=self._points.device)]
             far = torch.where(mask.unsqueeze(-1), points, torch.full_like(points, _FAR))
-            return torch.cdist(centres.detach(), far).argmin(dim=-1)
+            distance, nearest = torch.cdist(centres.detach(), far).min(dim=-1)
+            return nearest if within is None else torch.where(distance < within, nearest, -1)
         queries = centres.detach().to(torch.float64).numpy()
         # A non-finite query (a diverged plan) keeps index 0: its distance, recomputed from the query itself,
         # is NaN whatever point it is paired with, as with the brute force.
         finite = np.isfinite(queries).all(axis=-1)
         nearest = np.zeros(centres.shape[:2], dtype=np.int64)
+        bound = np.inf if within is None else within
         for b, row in enumerate(self._rows):
             tree = self._tree(int(row))
-            if tree is not None:
-                nearest[b, finite[b]] = tree[1][tree[0].query(queries[b, finite[b]], k=1)[1]]
+            if tree is None:
+                continue
+            # cKDTree answers "none closer than the bound" with index len(points): kept as -1 here.
+            found = tree[0].query(queries[b, finite[b]], k=1, distance_upper_bound=bound)[1]
+            nearest[b, finite[b]] = np.append(tree[1], -1)[found]
         return torch.from_numpy(nearest)

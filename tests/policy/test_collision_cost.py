@@ -84,3 +84,28 @@ def test_nearest_point_index_finds_the_brute_force_nearest_real_point_and_repeat
     diverged[0, :3] = torch.nan
     assert torch.equal(index.query(diverged)[:, 3:], found[:, 3:])
     assert torch.isnan(nearest_obstacle_distance(diverged, PointCloud(points, mask))[0, :3]).all()
+
+
+def test_a_bounded_nearest_point_search_gives_the_same_costs_and_marks_only_far_queries():
+    from lerobot_cape.policy.nearest import NearestPointIndex
+
+    generator = torch.Generator().manual_seed(1)
+    points = torch.rand(2, 400, 3, generator=generator)
+    mask = torch.ones(2, 400, dtype=torch.bool)
+    centres = torch.rand(2, 128, 3, generator=generator) * 1.4 - 0.2  # some inside the cloud, some outside
+    index = NearestPointIndex(points, mask)
+    exact = index.query(centres)
+    bounded = index.query(centres, within=0.05)
+    distance = torch.linalg.vector_norm(centres - points.gather(1, exact.unsqueeze(-1).expand(-1, -1, 3)), dim=-1)
+    near = distance < 0.05
+    assert near.any() and (~near).any()
+    assert torch.equal(bounded[near], exact[near]) and bool((bounded[~near] == -1).all())
+    # The cost built on it (max(0, r - d) with r within the bound) is unchanged, gradient included.
+    cloud = PointCloud(points, mask)
+    for within in (None, 0.05):
+        tau = centres.clone().requires_grad_(True)
+        cost = torch.relu(0.05 - nearest_obstacle_distance(tau, cloud, within=within)).sum()
+        cost.backward()
+        if within is None:
+            reference, reference_gradient = cost.detach(), tau.grad.clone()
+    assert torch.equal(cost.detach(), reference) and torch.equal(tau.grad, reference_gradient)
