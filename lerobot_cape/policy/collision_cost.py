@@ -184,6 +184,7 @@ class SphereCollisionCost:
 
     def __call__(self, tau: Tensor, point_cloud: PointCloud) -> Tensor:
         """(B, N, d) normalised trajectories -> (B,) cost in metres."""
+        poses = None if self.geometry == "sphere" and self.arm is None else self.poses_in_world(tau)
         if self.geometry == "sphere":
             positions = self.positions_in_metres(tau)
             if point_cloud.points.shape[1] == 0:
@@ -191,10 +192,10 @@ class SphereCollisionCost:
             distance = nearest_obstacle_distance(positions, point_cloud, within=self.clearance)
             cost = torch.relu(self.clearance - distance).sum(dim=-1)
         else:
-            cost = self.penetration(self.poses_in_world(tau), point_cloud, self.safety_margin).sum(dim=(1, 2))
+            cost = self.penetration(poses, point_cloud, self.safety_margin).sum(dim=(1, 2))
         if self.arm is None or not point_cloud.mask.any():
             return cost
-        return cost + self.arm_penetration(self.poses_in_world(tau), point_cloud, self.arm_margin).sum(dim=(1, 2))
+        return cost + self.arm_penetration(poses, point_cloud, self.arm_margin).sum(dim=(1, 2))
 
     def penetration(self, poses: Tensor, point_cloud: PointCloud, margin: float) -> Tensor:
         """(B, M, 9) world poses -> (B, M, S): how far (m) each sphere, grown by `margin`, enters the cloud."""
