@@ -7,8 +7,30 @@ OMPL rows are classical anchors beside them (`classical.py`), run through the sa
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from dataclasses import dataclass, field
+
+from lerobot.configs.policies import PreTrainedConfig
+
+from lerobot_cape.dp_guidance.configuration_cape_dp_guidance import CapeDPGuidanceConfig
+from lerobot_cape.policy.configuration_cape import CapeConfig
+
+# What a row takes from its checkpoint: the network, its diffusion schedule, its normalisation and how it
+# was trained. Every other field a policy type declares is an inference setting, which a row sets
+# itself (the paper's default unless the row names it), so a checkpoint trained with the CAPE row's
+# settings does not carry them into the rows that leave them out.
+CHECKPOINT_FIELDS: dict[type, frozenset[str]] = {
+    CapeConfig: frozenset({
+        "horizon", "pose_dim", "history_length", "max_demonstration_length", "starts_per_sample",
+        "num_diffusion_steps", "beta_start", "beta_end", "max_beta",
+        "unet_base_dim", "unet_dim_mults", "unet_kernel_size", "context_dim", "attention_heads", "time_embed_dim",
+        "optimizer_lr", "optimizer_betas", "optimizer_eps", "optimizer_weight_decay", "optimizer_grad_clip_norm",
+        "scheduler_warmup_steps", "normalization_mapping",
+    }),
+    # LeRobot's DiffusionConfig fields all come from the checkpoint; the guidance fields added on top do not.
+    CapeDPGuidanceConfig: frozenset(),
+}
 
 # The paper's inference (its single end-effector sphere, one plan from noise, no prior-quality check),
 # spelled out so that a checkpoint carrying other settings still runs the paper's CAPE.
@@ -56,6 +78,29 @@ METHODS: dict[str, dict] = {
     "OMPL (true geometry)": {"planner": "ompl_true_geometry"},
     "OMPL (observed cloud)": {"planner": "ompl_observed_cloud"},
 }
+
+
+def inference_fields(config_class: type[PreTrainedConfig]) -> tuple[str, ...]:
+    """The inference settings of a policy type: the fields it declares beyond its parent config, less
+    those its checkpoint owns."""
+    inherited = {f.name for f in dataclasses.fields(config_class.__mro__[1])}
+    return tuple(f.name for f in dataclasses.fields(config_class)
+                 if f.name not in inherited and f.name not in CHECKPOINT_FIELDS[config_class])
+
+
+def inference_defaults(config_class: type[PreTrainedConfig]) -> dict:
+    """Every inference setting of a policy type at its default (for `cape`: the paper's inference)."""
+    fields = {f.name: f for f in dataclasses.fields(config_class)}
+    return {name: fields[name].default if fields[name].default is not dataclasses.MISSING
+            else fields[name].default_factory() for name in inference_fields(config_class)}
+
+
+def effective_settings(config: PreTrainedConfig) -> dict:
+    """The inference settings a loaded policy actually runs with, as JSON values (for the records)."""
+    if type(config) not in CHECKPOINT_FIELDS:
+        return {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+    settings = {name: getattr(config, name) for name in inference_fields(type(config))}
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in settings.items()}
 
 
 def method_settings(method: str, task: str) -> dict:

@@ -184,6 +184,13 @@ def make_data(config: dict, out: Path) -> tuple[Path, bool]:
     return root, True
 
 
+def checkpoint_inference(config: dict) -> dict:
+    """The inference settings the trained checkpoint carries: the run's shared `inference`, then the CAPE
+    row's, so that a user who loads it elsewhere plans as the table's CAPE does. The rows themselves do not
+    read them (`runner.load_policy` starts every row from the paper's defaults)."""
+    return {**config.get("inference", {}), **METHODS["CAPE"]}
+
+
 def train(config: dict, out: Path, dataset_root: Path) -> tuple[Path, bool]:
     """The checkpoint `lerobot-train` leaves under `out/train`, and whether it was trained now."""
     train_dir = out / "train"
@@ -195,10 +202,8 @@ def train(config: dict, out: Path, dataset_root: Path) -> tuple[Path, bool]:
         shutil.move(train_dir, out / f"train.interrupted.{int(time.time())}")
     t = config["train"]
     flags = [f"--{k}={v}" for k, v in t.get("policy", {}).items()]
-    # The checkpoint carries the inference settings the run validated (its shared `inference`, then the
-    # CAPE row's), so that a user who loads it elsewhere plans as the table's CAPE does.
-    inference = {**config.get("inference", {}), **METHODS["CAPE"]}
-    flags += [f"--policy.{k}={str(v).lower() if isinstance(v, bool) else v}" for k, v in inference.items()]
+    flags += [f"--policy.{k}={str(v).lower() if isinstance(v, bool) else v}"
+              for k, v in checkpoint_inference(config).items()]
     # The CLI by module path, so a venv that is not activated still finds it.
     _run([sys.executable, "-m", "lerobot.scripts.lerobot_train", "--policy.type=cape", "--policy.device=cpu", "--policy.push_to_hub=false",
           f"--dataset.repo_id={DATASET_REPO_ID}", f"--dataset.root={dataset_root}", f"--steps={t['steps']}",
@@ -306,6 +311,20 @@ def _guided_checkpoint(path: Path, out: Path) -> Path:
     return write_guided_checkpoint(path, out / "dp_guidance")
 
 
+def source_commit() -> str | None:
+    """The git commit the package runs from ("+changes" when the tree differs from it), None outside a
+    checkout (an installed wheel)."""
+    source = Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=source, capture_output=True,
+                                text=True, check=True).stdout.strip()
+        changed = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=source,
+                                 capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return f"{commit}+changes" if changed else commit
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="reproduce_default",
@@ -374,6 +393,7 @@ def main(argv: list[str] | None = None) -> None:
         "settings": config,
         "policy_path": str(policy_path),
         "dp_policy_path": None if dp_policy_path is None else str(dp_policy_path),
+        "commit": source_commit(),
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.platform()}",
         # Every stage's own time, summed over the invocations that ran it (a resumed run reuses stages).
         **stages,

@@ -34,7 +34,12 @@ from lerobot_cape.constants import ENV_POINT_CLOUD, ENV_POINT_CLOUD_MASK
 from lerobot_cape.dp_guidance.configuration_cape_dp_guidance import CapeDPGuidanceConfig
 from lerobot_cape.envs.metrics import EpisodeMetrics
 from lerobot_cape.evaluation.classical import CLASSICAL_PLANNERS, load_classical_policy
-from lerobot_cape.evaluation.methods import DIFFUSION_POLICY_PLANNERS, Job
+from lerobot_cape.evaluation.methods import (
+    DIFFUSION_POLICY_PLANNERS,
+    Job,
+    effective_settings,
+    inference_defaults,
+)
 from lerobot_cape.policy.configuration_cape import CapeConfig
 
 ENV_TYPE = "panda_clutter"
@@ -50,6 +55,7 @@ class EpisodeRecord(EpisodeMetrics):
     task: str
     overrides: dict  # the study's own settings (planner, swept values)
     inference: dict  # the run's shared settings
+    effective: dict  # every inference setting the policy ran with (paper defaults + shared + own)
     first_plan_s: list[float] = field(default_factory=list)
     refinement_s: list[float] = field(default_factory=list)
     wall_s: float = 0.0
@@ -67,12 +73,18 @@ def load_policy(policy_path: str | Path, env_cfg, overrides: dict):
     cfg = PreTrainedConfig.from_pretrained(policy_path)
     if overrides.get("planner") in DIFFUSION_POLICY_PLANNERS:
         overrides = diffusion_policy_settings(cfg, overrides)
+    elif not isinstance(cfg, CapeConfig):
+        raise ValueError(f"policy_path: expected a cape checkpoint for planner {overrides.get('planner')!r}, "
+                         f"got type {cfg.type!r}")
     fields = {f.name for f in dataclasses.fields(cfg)}
     for name in overrides:
         if name not in fields:
             raise ValueError(f"overrides: expected fields of {type(cfg).__name__}, got {name!r}")
-    # replace() runs the config's __post_init__ checks, which setattr would skip (delta=99 would then run).
-    cfg = dataclasses.replace(cfg, **overrides, pretrained_path=str(policy_path), device="cpu")
+    # A row is its settings alone: every inference field it leaves out runs at the paper's default, not at
+    # whatever the checkpoint was saved with. replace() runs the config's __post_init__ checks, which
+    # setattr would skip (delta=99 would then run).
+    settings = {**inference_defaults(type(cfg)), **overrides}
+    cfg = dataclasses.replace(cfg, **settings, pretrained_path=str(policy_path), device="cpu")
     policy = make_policy(cfg, env_cfg=env_cfg)
     policy.eval()
     preprocessor, postprocessor = make_pre_post_processors(
@@ -227,6 +239,7 @@ def _run_episode(env, policy, preprocessor, postprocessor, env_preprocessor, env
         task=job.task,
         overrides=dict(job.overrides),
         inference=dict(job.inference),
+        effective=effective_settings(policy.config),
         first_plan_s=policy.first_plan_wall_times[first_plans_before:],
         refinement_s=policy.refinement_wall_times[refinements_before:],
         wall_s=wall,

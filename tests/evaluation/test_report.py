@@ -41,3 +41,34 @@ def test_the_report_reads_only_this_runs_jobs_not_an_earlier_runs_files_left_in_
     assert [r["outcome"] for r in current] == ["success"]
     cell = table_one(current)["CAPE"]["cells"]["hard_full"]
     assert (cell["episodes"], cell["SR"]) == (1, 1.0)
+
+
+def test_cape_report_rebuilds_the_runs_tables_from_its_results_json_alone(tmp_path):
+    from lerobot_cape.evaluation.report import main, write_report
+
+    episodes = tmp_path / "run" / "episodes"
+    episodes.mkdir(parents=True)
+    records = [{**_record("CAPE", "success", seed=0), "turning_angle": 2.0, "mean_squared_jerk": 30.0},
+               _record("CAPE", "collision", hand=True, seed=3)]
+    (episodes / "table-CAPE-hard_full.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    run_info = {"command": "cape-reproduce", "config": "reproduce_default.json", "layout_split": "eval",
+                "commit": "abc1234", "settings": {"data": {"seed": 0}, "train": {"seed": 1000, "steps": 5}}}
+    report = write_report(tmp_path / "run", run_info)
+    (tmp_path / "run" / "episodes" / "table-CAPE-hard_full.jsonl").unlink()  # the page needs results.json only
+    page = tmp_path / "results.md"
+    main([str(tmp_path / "run" / "results.json"), "--out", str(page)])
+    text = page.read_text()
+    table = report.split("## Table I")[1].split("## Run")[0].strip()
+    assert table in text  # the same tables as the run's own report, cell for cell
+    assert "commit abc1234" in text and "evaluation episodes (= sampler seeds) 0, 3" in text
+
+
+def test_cape_report_names_what_it_expected_for_a_file_that_is_not_a_runs_results(tmp_path):
+    from lerobot_cape.evaluation.report import main
+
+    other = tmp_path / "results.json"
+    other.write_text(json.dumps({"episodes": 3}))
+    with pytest.raises(SystemExit, match="expected a cape-reproduce results.json"):
+        main([str(other)])
+    with pytest.raises(SystemExit, match="expected a readable results.json"):
+        main([str(tmp_path / "missing.json")])

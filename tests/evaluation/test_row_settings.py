@@ -1,0 +1,109 @@
+"""Every Table I row runs exactly the settings it names: nothing but the weights and the normalisation
+comes from the checkpoint, even one trained with the main job's flags (the CAPE row's settings)."""
+
+import dataclasses
+import json
+
+import pytest
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.envs.factory import make_env_config
+
+from lerobot_cape.evaluation.methods import (
+    EXTENDED_INFERENCE,
+    METHODS,
+    PAPER_INFERENCE,
+    TABLE_CELLS,
+    effective_settings,
+    inference_defaults,
+)
+from lerobot_cape.evaluation.reproduce import checkpoint_inference, plan_jobs, resolve_config
+from lerobot_cape.evaluation.runner import ENV_TYPE, load_policy, run_job
+from lerobot_cape.policy.configuration_cape import CapeConfig
+
+CAPE_ROWS = [m for m, s in METHODS.items() if s["planner"] in ("cape", "mpd", "mpd_refine")]
+
+
+@pytest.fixture(scope="module")
+def main_job_config():
+    return json.loads(resolve_config("reproduce_default").read_text())
+
+
+@pytest.fixture(scope="module")
+def main_job_checkpoint(tiny_cape_checkpoint, main_job_config, tmp_path_factory):
+    """The tiny checkpoint saved with the inference flags the main job trains its checkpoint with."""
+    directory = tmp_path_factory.mktemp("main_job_checkpoint")
+    for path in tiny_cape_checkpoint.iterdir():
+        (directory / path.name).write_bytes(path.read_bytes())
+    config = PreTrainedConfig.from_pretrained(tiny_cape_checkpoint)
+    config = dataclasses.replace(config, **checkpoint_inference(main_job_config))
+    config._save_pretrained(directory)
+    saved = json.loads((directory / "config.json").read_text())
+    assert saved["arm_links"] is True and saved["plan_candidates"] == 4  # the leak this file guards against
+    return directory
+
+
+def _effective(checkpoint, job) -> dict:
+    policy, _, _ = load_policy(checkpoint, make_env_config(ENV_TYPE, task=job.task), job.settings)
+    return effective_settings(policy.config)
+
+
+def test_every_row_runs_the_paper_defaults_plus_its_own_settings_on_every_cell(main_job_checkpoint,
+                                                                                main_job_config):
+    jobs = [j for j in plan_jobs(main_job_config) if j.study == "table" and j.method in CAPE_ROWS]
+    assert {(j.method, j.task) for j in jobs} == {(m, c.task) for m in CAPE_ROWS for c in TABLE_CELLS}
+    for job in jobs:
+        expected = {**inference_defaults(CapeConfig), **job.settings}
+        expected = {k: list(v) if isinstance(v, tuple) else v for k, v in expected.items()}
+        assert _effective(main_job_checkpoint, job) == expected, (job.method, job.task)
+
+
+def test_cape_paper_is_the_papers_inference_on_every_cell(main_job_checkpoint, main_job_config):
+    shared = main_job_config["inference"]
+    paper = {k: list(v) if isinstance(v, tuple) else v for k, v in inference_defaults(CapeConfig).items()}
+    for job in plan_jobs(main_job_config):
+        if job.study == "table" and job.method == "CAPE (paper)":
+            effective = _effective(main_job_checkpoint, job)
+            assert effective == {**paper, **shared, **PAPER_INFERENCE, "planner": "cape"}
+            assert effective["arm_links"] is False and effective["collision_geometry"] == "sphere"
+            assert effective["plan_candidates"] == 1 and effective["prior_check"] is False
+
+
+def test_wrist_rows_plan_without_the_arm_links_and_full_rows_with_them(main_job_checkpoint, main_job_config):
+    for job in plan_jobs(main_job_config):
+        if job.study != "table" or job.method not in CAPE_ROWS:
+            continue
+        effective = _effective(main_job_checkpoint, job)
+        extended = job.method != "CAPE (paper)"
+        assert effective["arm_links"] is (extended and not job.task.endswith("_wrist")), (job.method, job.task)
+        if extended:
+            assert effective["plan_candidates"] == EXTENDED_INFERENCE["plan_candidates"]
+
+
+def test_every_inference_field_is_a_row_setting_or_the_checkpoints():
+    inference = set(inference_defaults(CapeConfig))
+    assert {"planner", "arm_links", "collision_geometry", "plan_candidates", "prior_check", "delta", "m",
+            "guidance_scale", "chi"} <= inference
+    assert not inference & {"horizon", "num_diffusion_steps", "unet_base_dim", "history_length"}
+
+
+def test_the_episode_record_holds_the_settings_that_ran(main_job_checkpoint, tmp_path):
+    job = next(j for j in plan_jobs({"table": {"episodes": 1}, "inference": {"guidance_scale": 0.05}})
+               if j.method == "CAPE (paper)" and j.task == "medium_wrist")
+    run_job(main_job_checkpoint, job, tmp_path, {"max_episode_steps": 2, "point_cloud_size": 128},
+            show_progress=False)
+    (line,) = (tmp_path / "episodes" / f"{job.name}.jsonl").read_text().splitlines()
+    effective = json.loads(line)["effective"]
+    assert effective["arm_links"] is False and effective["plan_candidates"] == 1
+    assert effective["guidance_scale"] == 0.05 and effective["collision_geometry"] == "sphere"
+
+
+def test_a_record_without_the_settings_that_ran_is_run_again(main_job_checkpoint, tmp_path):
+    job = next(j for j in plan_jobs({"table": {"episodes": 1}}) if j.method == "CAPE" and j.task == "easy_full")
+    env = {"max_episode_steps": 2, "point_cloud_size": 128}
+    (record,) = run_job(main_job_checkpoint, job, tmp_path, env, show_progress=False)
+    path = tmp_path / "episodes" / f"{job.name}.jsonl"
+    old = json.loads(path.read_text())
+    del old["effective"]  # a record written before the settings were recorded, possibly with leaked ones
+    path.write_text(json.dumps(old) + "\n")
+    (rerun,) = run_job(main_job_checkpoint, job, tmp_path, env, show_progress=False)
+    assert json.loads(path.read_text())["effective"] == rerun.effective == record.effective
