@@ -1,4 +1,4 @@
-"""Obstacle-free plan quality of a checkpoint on held-out demonstrations (the README's training figures).
+"""Obstacle-free plan quality of a checkpoint on held-out demonstrations (docs/results.md, Training).
 
 For each episode of a dataset the policy has not trained on (e.g. `cape-make-dataset --num-trajectories
 40 --root data/val40 --seed 99`), plans once from noise between the episode's start and goal with an

@@ -1,4 +1,4 @@
-"""Refinement wall times of the CAPE rows on real benchmark episodes (the speed figure of the README).
+"""Refinement wall times of the CAPE rows on real benchmark episodes (docs/speed.md).
 
     python examples/refinement_times.py --policy-path results/train/checkpoints/last/pretrained_model
 
