@@ -32,31 +32,24 @@ CHECKPOINT_FIELDS: dict[type, frozenset[str]] = {
     CapeDPGuidanceConfig: frozenset(),
 }
 
-# The paper's inference (its single end-effector sphere, one plan from noise, no prior-quality check),
-# spelled out so that a checkpoint carrying other settings still runs the paper's CAPE.
+# The paper's inference (its single end-effector sphere, one plan from noise, no prior-quality check).
+# Every inference field a row leaves out is the paper's default anyway (`runner.load_policy`); these are
+# spelled out so that the row reads as what it is.
 PAPER_INFERENCE: dict = {"collision_geometry": "sphere", "safety_margin": 0.06, "plan_candidates": 1,
                          "prior_check": False}
-# Beyond the paper (issue 9), for every planner where it applies: the spheres of the hand and link 7 in
-# the cost, best of 4 plans from noise, and the prior-quality check with its escalation ladder (the
-# ladder's own settings are CapeConfig's defaults). The spheres already enclose the hand, so the safety
-# margin only absorbs tracking error and the cloud's sampling (0.03 m instead of the paper's 0.06 m).
-# Chosen on validation layouts (20 episodes per cell, the default run's checkpoint): CAPE SR Env1 0.70,
-# Env4 1.00, Env3 1.00 against the paper's settings' 0.00 / 0.40 / 0.60 (the hand's spheres alone:
-# 0.35 / 0.90; the check and best-of-4 with the paper's sphere: 0.05 / 0.60).
-# The arm's links 2-6 join the cost and the check (full-body guidance, `arm_links`): on validation Env1
-# (100 episodes, the full run's checkpoint) 14 of CAPE's 16 collisions were the links' alone; with them
-# CAPE's SR went 0.84 -> 0.94 (link margin 0.015 m; 0.88 at 0, 0.92 at 0.03), Env3 and Env4 stayed 1.00.
+# Beyond the paper, for every planner where it applies: the spheres of the hand and link 7 (which already
+# enclose the hand, so the margin only absorbs tracking error and the cloud's sampling), best of 4 plans
+# from noise, the prior-quality check with its escalation ladder (CapeConfig's defaults), and the arm's
+# links 2-6 (full-body guidance), whose collisions no end-effector geometry sees. Each was chosen on
+# validation layouts: docs/beyond_the_paper.md has the tables.
 EXTENDED_INFERENCE: dict = {"collision_geometry": "hand_wrist", "safety_margin": 0.03, "plan_candidates": 4,
                             "prior_check": True, "arm_links": True, "arm_margin": 0.015}
-# Under a wrist camera the cloud is partial, and the tight hand spheres let plans fly low over obstacles
-# seen late: on validation (Env3 wrist, 20 episodes) hand_wrist gave 0.55, the paper's sphere 0.85, a
-# front camera added to the same cloud 1.00. Adding the paper's sphere at the TCP with its 0.06 m margin
-# restores 0.85 there; in the full regime it would close the hand-sized gaps of Env1 (0.9 -> 0.6 on 10
-# validation episodes), so it applies to the limited regime only.
+# Under a wrist camera the cloud shows only what was seen so far, and the tight hand spheres let plans fly
+# low over obstacles seen late: the paper's sphere at the TCP with its margin joins them there. In the full
+# regime it would close Env1's hand-sized gaps, so it applies to the limited regime only.
 LIMITED_REGIME_INFERENCE: dict = {"collision_geometry": "hand_wrist_sphere", "safety_margin": 0.06}
-# The links stay out of the limited regime's cost: on validation Env3 wrist (100 episodes) every outcome
-# was the same with and without them (0.90 SR; all 9 collisions the hand's), at +2-3 ms per refinement,
-# and the wrist camera rarely sees where the links pass.
+# The links stay out of the limited regime's cost: the wrist camera rarely sees where they pass, and on
+# validation they changed no outcome there, at a cost in time.
 FULL_REGIME_ONLY: tuple[str, ...] = ("arm_links", "arm_margin")
 
 # LeRobot's own Diffusion Policy (`lerobot-train --policy.type=diffusion`, its own checkpoint), run as policy
@@ -64,8 +57,8 @@ FULL_REGIME_ONLY: tuple[str, ...] = ("arm_links", "arm_margin")
 DIFFUSION_POLICY_PLANNERS: dict[str, bool] = {"lerobot_dp_guidance": True, "lerobot_dp": False}
 
 # Table I's rows, in the paper's order (weakest first). The `cape` planner `dp_guidance` (the CAPE network
-# re-planned from noise without the goal clamp) left the table: it tracked MPD+Refine within 0.02 SR in
-# every column of the full run, and it is not the paper's DP+Guidance.
+# re-planned from noise without the goal clamp) is not the paper's DP+Guidance and is not a row: it tracked
+# MPD+Refine in every column (docs/beyond_the_paper.md).
 METHODS: dict[str, dict] = {
     "DP": {"planner": "lerobot_dp"},
     "DP+Guidance": {"planner": "lerobot_dp_guidance"},
@@ -104,8 +97,8 @@ def effective_settings(config: PreTrainedConfig) -> dict:
 
 
 def method_settings(method: str, task: str) -> dict:
-    """A row's settings on one env task: the extended rows use the limited regime's geometry (and no arm
-    links) on wrist tasks."""
+    """A row's settings on one env task (every inference field it leaves out runs at the paper's default):
+    the extended rows use the limited regime's geometry and no arm links on wrist tasks."""
     settings = dict(METHODS[method])
     extended = all(settings.get(k) == v for k, v in EXTENDED_INFERENCE.items())
     if extended and task.endswith("_wrist"):
