@@ -15,7 +15,7 @@ import time
 import numpy as np
 import torch
 
-from lerobot_cape.envs.layouts import generate_layout
+from lerobot_cape.envs.layout_generation import generate_layout
 from lerobot_cape.envs.panda_clutter_env import PandaClutterEnv
 from lerobot_cape.envs.scenes import N_LAYOUTS, SCENE_NAMES
 

@@ -42,198 +42,150 @@ def require_cape_checkpoint(pretrained_name_or_path: str | Path) -> None:
 class CapeConfig(PreTrainedConfig):
     """Configuration of the CAPE policy: a trajectory diffusion model plus the inference-time planners.
 
-    Defaults are the paper's (hyperparameter table of CAPE-paper.tex). The fields users usually change are
-    `planner` (at evaluation time: one checkpoint runs all four methods), `guidance_scale`, `delta`, `m`,
-    `chi`, and, for training, the network size (`unet_base_dim`, `unet_dim_mults`).
+    Defaults are the paper's (its hyperparameter table); every field beyond the paper is off or neutral by
+    default, so a default config runs the paper's CAPE. The fields you will most likely change:
+    `planner` (at evaluation time: one checkpoint runs every method, `--policy.planner=mpd`),
+    `guidance_scale`, `delta`, `m` and `chi` (inference), the network size (`unet_base_dim`,
+    `unet_dim_mults`) for training, and, beyond the paper, `collision_geometry`, `plan_candidates`,
+    `prior_check` and `arm_links`. docs/configuration.md gives every field's reason and the evidence
+    behind its default.
 
-    Training data (plain `lerobot-train` on a LeRobotDataset whose episodes are demonstrations): every
-    dataset frame is a random start point along its demonstration. `action_delta_indices` =
-    `range(max_demonstration_length)` brings the rest of the demonstration (padding flagged in
-    `action_is_pad`), `observation_delta_indices` = `range(-history_length + 1, 1)` brings the state history
-    (LeRobot applies it to every `observation.*` key, so `observation.goal` arrives as (B, H, 9) and the
-    last entry is used). The training trajectory is `[state_t, action_t, ..., last non-pad action]` (the
-    last action of an episode is the goal), resampled to `horizon` waypoints: linear interpolation by index
-    when longer, end-padding with the goal when shorter (`lerobot_cape.policy.trajectory`).
-
-    Normalisation: `observation.state`, `observation.goal` and `action` are min-max normalised to [-1, 1]
-    with the ACTION's dataset statistics, so start, goal and trajectory share one space and the boundary
-    clamping is consistent. The collision cost is computed in metres: the model keeps the action statistics
-    as buffers (saved in the checkpoint) and unnormalises positions differentiably inside the cost.
-    `observation.point_cloud` (B, P, 3, metres, world frame) and `observation.point_cloud_mask` (B, P) are
-    never normalised.
-
-    Planners (`planner`), all using the same network and the same guidance (Algorithm 1):
-      - "cape": Algorithm 2. A first plan from Gaussian noise with T guided denoising steps; its waypoints
-        1..m are executed (waypoint 0 is the current state); before every next prefix the unexecuted rest,
-        between the current state and the goal, is brought back to `horizon` waypoints (end-padded with
-        the goal by default, see `prior_resampling`), noised to level `delta` with the forward process
-        q(tau_delta | tau_0), and denoised from `delta` with the current point cloud and context (delta
-        network passes per refinement).
-      - "mpd": Motion Planning Diffusion (Carvalho et al.). One guided plan from noise at the start of the
-        episode; the whole plan (waypoints 1..N-1) is executed, then the goal is held. Never re-plans.
-      - "mpd_refine": MPD with prior-free refinement. A new guided plan from Gaussian noise (T passes) with
-        the current context every m waypoints, start and goal clamped.
-      - "dp_guidance": Diffusion-Policy-style receding horizon with guidance. A new guided plan from noise
-        every m waypoints; the goal is only conditioning (only the start is clamped, not the goal).
+    Notes on the inputs and outputs:
+        - `observation.state` (the current 9-D TCP pose: position in metres, 6-D rotation) and
+          `observation.goal` (9-D) are required inputs, `action` (the next 9-D TCP target) the output.
+          All three are min-max normalised with the action's dataset statistics, so start, goal and
+          plan share one space; the cost unnormalises positions to metres inside itself.
+        - `observation.point_cloud` (B, P, 3, metres, world frame) and `observation.point_cloud_mask`
+          (B, P) feed the guidance, never normalised; `observation.joint_positions` (B, 7, rad) is
+          needed with `arm_links` only.
+        - Training (plain `lerobot-train` on a dataset of demonstrations): every frame is a start point
+          along its demonstration; `action_delta_indices` brings the rest of it, resampled to `horizon`
+          waypoints (`lerobot_cape.policy.trajectory`).
 
     Args:
-        horizon: N, waypoints per planned trajectory (waypoint 0 is the start, N-1 the goal). Must be
-            divisible by 2 ** (len(unet_dim_mults) - 1).
-        pose_dim: d, size of one waypoint: position (3, metres) + 6-D rotation (first two columns of R).
-        history_length: H, number of past end-effector states (current included) in the task context.
-        max_demonstration_length: frames of the longest demonstration; the action window per training
-            sample (`action_delta_indices`). `cape-make-dataset` writes at most 48 frames an episode; a
-            dataset with a longer episode is refused at policy creation (raise this field to fit it).
-        starts_per_sample: k, training trajectories drawn from one loaded sample: its own frame and k - 1
-            random later start points along the same window (the paper's start-point augmentation).
-            The effective batch is `batch_size * k`; loading, not the network, bounds CPU training.
-        num_diffusion_steps: T, diffusion steps of the DDPM (noise levels 1..T).
-        beta_start: first beta of the exponential variance schedule (MPD's `exponential_beta_schedule`).
-        beta_end: last beta of that schedule before clipping; betas are clipped to `max_beta` so that
-            alpha_T > 0 and the posterior mean stays finite.
-        max_beta: upper clip of the betas.
-        clip_denoised: clip the epsilon-implied clean trajectory to the normalised data range [-1, 1] before
-            forming the posterior mean (as MPD does). With False the posterior mean is exactly the paper's
-            1/sqrt(alpha_t) (tau_t - (1-alpha_t)/sqrt(1-alpha_bar_t) eps).
-        unet_base_dim: channels of the first U-Net level.
-        unet_dim_mults: channel multipliers per U-Net level (one downsampling between levels).
-        unet_kernel_size: temporal convolution kernel size.
-        context_dim: width of the task-context tokens (start, goal, H history states) the U-Net
-            cross-attends to.
-        attention_heads: heads of every cross-attention layer (must divide every level's channels).
-        time_embed_dim: width of the diffusion-step embedding.
-        planner: which inference method runs: "cape", "mpd", "mpd_refine" or "dp_guidance" (see above).
-            Overridable at evaluation: `lerobot-eval --policy.path=... --policy.planner=mpd`.
-        delta: intermediate noise level of the CAPE prior (network passes per refinement), 1 <= delta <= T.
-        prior_resampling: how the CAPE prior (current state, unexecuted rest, goal: N - m points) is made N
-            waypoints again. "pad" (default): the paper's fixed-length normalisation of trajectories, which
-            end-pads a sequence shorter than N with its goal (the rest always is shorter), so the waypoint
-            spacing the plan learned is kept; "interpolate": LinearInterpolate read as a stretch by index,
-            which shrinks the spacing by (N-1-m)/(N-1) at every refinement, so the approach to the goal
-            slows down geometrically (measured: it stalls short of the goal).
-        m: trajectory prefix length, waypoints executed between two (re)plans.
+        horizon: N, waypoints per plan (start to goal); a multiple of 2 ** (len(unet_dim_mults) - 1).
+        history_length: H, past TCP states (current included) in the task context.
+        planner: "cape" (Algorithm 2: prior-seeded refinement), "mpd" (one guided plan, never
+            re-planned), "mpd_refine" (a fresh guided plan every m waypoints) or "dp_guidance"
+            (receding horizon, the goal only conditioning).
+        delta: noise level the CAPE prior is re-noised to before each refinement (1 <= delta <= T).
+        m: waypoints executed between two (re)plans.
         guidance_scale: lambda, strength of the collision-cost gradient step.
-        guidance_space: where the step -lambda * grad L is taken. "normalized": the gradient w.r.t. the
-            min-max-normalised trajectory, added to it (MPD's convention); a waypoint then moves by
-            lambda * (span/2)^2 * grad_p L metres, so the step depends on the dataset's box and is
-            anisotropic (here the z span is a third of the y span: ten times smaller steps upwards).
-            "metric": the step is taken on the positions in metres, -lambda * grad_p L, the same in every
-            direction and for every dataset (lambda in metres per unit of the metric cost's gradient).
-        chi: guidance start step; guidance is applied at denoising steps t <= chi.
-        sphere_radius: r_eef, radius (m) of the sphere approximating the end-effector in the cost.
-        safety_margin: epsilon, safety distance (m) added to the radius in the cost.
-        workspace_margin: a goal whose position lies outside the training positions' bounding box (action
-            statistics min/max) enlarged by this margin (m) on every side is rejected with a ValueError.
-        collision_geometry: the end-effector in the collision cost (and the prior-quality check).
-            "sphere" (default): the paper's single sphere of radius `sphere_radius` at the TCP. "hand":
-            the spheres of `collision_cost.HAND_SPHERES`, fixed in the TCP frame over the Panda hand and
-            fingers and placed by each waypoint's 6-D rotation, so that guidance can also turn the hand
-            (the paper's sphere leaves the hand's corners at r + epsilon: 185 of 196 CAPE collisions
-            of the full run were the hand's). "hand_wrist": those and `LINK7_SPHERES` over link 7, which is
-            rigid with the hand (the wrist, where arm-only collisions start). "hand_wrist_sphere": those
-            and the paper's sphere at the TCP, for a cloud that only shows what a camera has seen so far
-            (wrist regime): the hand's spheres fit the seen surfaces tightly, and on validation medium_wrist
-            the hand hit obstacles the wrist camera had barely seen (in 8 of 9 collisions the obstacle had
-            no point in the first cloud, in 4 under 45 points at the collision step); the sphere's
-            clearance below the fingers keeps the hand higher (mean TCP height over the first 10 steps
-            0.227 m with the sphere, 0.174 m with the hand's spheres), clear of what is not yet seen. `safety_margin` is added to every sphere.
-        arm_links: full-body guidance (beyond the paper, whose Conclusion leaves it open): the arm's links
-            2-6 join the cost and the check as spheres (`collision_cost.ArmLinkSpheres`), placed along the
-            plan from the arm's joint angles, which the batch must then carry as `observation.joint_positions`
-            (B, 7) rad (the benchmark env provides them). On validation Env1 14 of CAPE's 16 collisions were
-            the links' alone (links 3-5 in 13), which no end-effector geometry sees. False (default): the
-            paper's end-effector-only cost.
-        arm_margin: epsilon (m) of the link spheres in the cost (`safety_margin` is the end-effector's).
-            The spheres' radii (up to 0.079 m) exceed the hulls' half thickness (0.055 m). On validation Env1 (100
-            episodes, the full run's checkpoint) CAPE's SR was 0.88 at 0, 0.94 at 0.015 (default) and
-            0.92 at 0.03, where 6 episodes stalled (not completed) before gaps the spheres could not pass.
-        guide_rotation: with a "hand" geometry, whether guidance also turns the hand (the cost's gradient
-            w.r.t. the waypoints' 6-D rotation); False moves positions only, as the paper's sphere does.
-        plan_candidates: K plans from Gaussian noise drawn in one batched network call whenever a planner
-            plans from noise (every first plan; every re-plan of "mpd_refine" and "dp_guidance"); the
-            one with the lowest collision cost along its segments (the check's `plan_cost`), path length
-            breaking ties, is kept. 1 (default): the paper's single plan.
-        prior_check: after every plan, check whether its next `prior_check_waypoints` segments are still
-            in collision (the end-effector geometry, grown by `prior_check_margin`, overlapping the cloud
-            at `prior_check_points_per_segment` samples per segment) and, where they are, climb the
-            escalation ladder: `escalation_deltas` (CAPE refinements only: the prior re-noised to that
-            level), then, with `escalation_fresh`, fresh plans from noise; `escalation_candidates`
-            candidates per rung in one batched network call, the best kept. False (default): the
-            paper's planners, which never check.
-        prior_check_waypoints: segments checked from the current state (the next prefix and a little
-            beyond it; a collision further ahead is left to later refinements, with a fresher cloud).
-        prior_check_points_per_segment: samples per segment between two waypoints (a plan's waypoints
-            can straddle an obstacle the segment runs through).
-        prior_check_margin: metres added to every sphere's radius by the check and by the candidates'
-            ranking cost (not the guidance's `safety_margin`, so a plan guidance keeps within its margin
-            does not fire).
-        escalation_deltas: the ladder's re-noise rungs, increasing noise levels (each a CAPE refinement of
-            the same prior from that level: more freedom to leave a bad mode, more network passes); a
-            level at or below `delta` is skipped (it is no further from the prior than the refinement).
-        escalation_fresh: the ladder's last rung: fresh plans from Gaussian noise (T passes), for every
-            planner.
-        escalation_candidates: candidates per rung, denoised as one batch.
-        optimizer_lr: Adam learning rate.
-        optimizer_betas: Adam betas.
-        optimizer_eps: Adam epsilon.
-        optimizer_weight_decay: Adam weight decay.
-        optimizer_grad_clip_norm: gradient-norm clip used by lerobot-train.
-        scheduler_warmup_steps: None (default, the paper's constant learning rate) or the number of linear
-            warm-up steps of a cosine annealing to zero over the run (LeRobot's
-            `cosine_annealing_with_warmup`), which the short CPU runs of the main job use.
-        normalization_mapping: LeRobot's per-feature-type normalisation; CAPE supports MIN_MAX only (the
-            in-cost unnormalisation assumes it).
+        chi: guidance at the denoising steps t <= chi.
+        sphere_radius: r_eef (m), the paper's end-effector sphere.
+        safety_margin: epsilon (m), added to every end-effector sphere's radius.
+        collision_geometry: the end-effector in the cost: "sphere" (the paper's), "hand", "hand_wrist"
+            or "hand_wrist_sphere" (`collision_cost.end_effector_spheres`).
+        plan_candidates: K, plans drawn whenever a planner plans from noise; the lowest-cost one is kept.
+        prior_check: check every plan's next segments and escalate where they still collide.
+        arm_links: the arm's links 2-6 join the cost (full-body guidance).
+        unet_base_dim: channels of the first U-Net level.
+        unet_dim_mults: channel multipliers per U-Net level.
+        scheduler_warmup_steps: None (the paper's constant learning rate) or warm-up steps of a cosine
+            annealing to zero.
     """
 
+    # --- The network and its trajectories (the checkpoint's; the paper's hyperparameter table) ---
+    # N, the paper's trajectory length: waypoints per plan, waypoint 0 the start and N-1 the goal.
     horizon: int = 32
+    # d, the paper's 9-D waypoint: position (3, m) + 6-D rotation (first two columns of R).
     pose_dim: int = POSE_DIM
+    # H, the paper's observation horizon: past TCP states (current included) in the task context.
     history_length: int = 8
-    max_demonstration_length: int = 48
-    starts_per_sample: int = 4
-
-    num_diffusion_steps: int = 25
-    beta_start: float = 1e-4
-    beta_end: float = 1.0
-    max_beta: float = 0.999
-    clip_denoised: bool = True
-
+    # Channels of the first U-Net level: the paper gives no size; a network that trains on a CPU.
     unet_base_dim: int = 32
+    # Channel multipliers per U-Net level, one downsampling between levels.
     unet_dim_mults: tuple[int, ...] = (1, 2, 4)
+    # Temporal convolution kernel of the U-Net's residual blocks.
     unet_kernel_size: int = 5
+    # Width of the context tokens (start, goal, H states) the U-Net cross-attends to (the paper's conditioning).
     context_dim: int = 64
+    # Heads of every cross-attention layer; must divide every level's width.
     attention_heads: int = 4
+    # Width of the diffusion-step embedding.
     time_embed_dim: int = 64
 
+    # --- Diffusion (the paper's DDPM: T steps, exponential variance schedule) ---
+    # T, the paper's diffusion steps: noise levels 1..T of a plan from Gaussian noise.
+    num_diffusion_steps: int = 25
+    # First beta of MPD's exponential schedule (the paper's "exponential").
+    beta_start: float = 1e-4
+    # Last beta of that schedule before clipping.
+    beta_end: float = 1.0
+    # Upper clip of the betas: keeps alpha_T > 0, so the posterior mean stays finite.
+    max_beta: float = 0.999
+    # Clip the implied clean plan to [-1, 1] before the posterior mean, as MPD does (False: the paper's formula).
+    clip_denoised: bool = True
+
+    # --- The paper's method: planner and guidance (Algorithms 1 and 2) ---
+    # Which inference method runs; one checkpoint runs all four, so rows differ only in their sampling.
     planner: str = "cape"
+    # delta, the paper's intermediate noise level: network passes per CAPE refinement.
     delta: int = 2
+    # How the prior is made N waypoints again: "pad" keeps the plan's waypoint spacing ("interpolate" stalls).
     prior_resampling: str = "pad"
+    # m, the paper's prefix length: waypoints executed between two (re)plans.
     m: int = 2
+    # lambda, the paper's guidance strength.
     guidance_scale: float = 0.2
+    # Where the step is taken: "normalized" as MPD's code ("metric": metres, the same in every direction).
     guidance_space: str = "normalized"
+    # chi, the paper's guidance start step: guidance at t <= chi only, so early steps keep the data's modes.
     chi: int = 5
+    # r_eef (m), the paper's end-effector sphere.
     sphere_radius: float = 0.08
+    # epsilon (m), the paper's safety distance, added to every end-effector sphere.
     safety_margin: float = 0.06
-    workspace_margin: float = 0.05
+
+    # --- Beyond the paper: the end-effector's geometry ---
+    # The end-effector in the cost and the check; "sphere" is the paper's, the others cover the real hand.
     collision_geometry: str = "sphere"
-    arm_links: bool = False
-    arm_margin: float = 0.015
+    # With a hand geometry, guidance also turns the hand (the gradient w.r.t. the 6-D rotation).
     guide_rotation: bool = True
+
+    # --- Beyond the paper: best of K, the prior-quality check and its escalation ladder ---
+    # K plans from noise in one batched call, the lowest-cost kept; 1 is the paper's single plan.
     plan_candidates: int = 1
+    # Check each plan's next segments and escalate where they collide (the paper leaves prior quality open).
     prior_check: bool = False
+    # Segments checked: the next prefix and a little beyond (further collisions get a fresher cloud later).
     prior_check_waypoints: int = 4
+    # Samples per segment: a plan's waypoints can straddle an obstacle its segment runs through.
     prior_check_points_per_segment: int = 4
+    # Metres added to the spheres by the check and the ranking (not the guidance's margin, so it fires less).
     prior_check_margin: float = 0.0
+    # The ladder's re-noise rungs (CAPE refinements only): more noise, more freedom to leave a bad mode.
     escalation_deltas: tuple[int, ...] = (6,)
+    # The ladder's last rung: fresh plans from Gaussian noise, for every planner.
     escalation_fresh: bool = True
+    # Candidates per rung, denoised as one batch.
     escalation_candidates: int = 4
 
+    # --- Beyond the paper: the arm's links (full-body guidance) ---
+    # Links 2-6 as spheres in the cost and the check, where no end-effector geometry sees the arm's collisions.
+    arm_links: bool = False
+    # epsilon (m) of the link spheres: their fit already exceeds the hulls, so a small margin suffices.
+    arm_margin: float = 0.015
+
+    # --- Execution: what inference accepts ---
+    # A goal farther than this (m) outside the training positions' box is refused: the network never saw it.
+    workspace_margin: float = 0.05
+
+    # --- Training ---
+    # Frames of the longest demonstration: the action window of a training sample.
+    max_demonstration_length: int = 48
+    # k start points per loaded sample (the paper's start-point augmentation); effective batch batch_size * k.
+    starts_per_sample: int = 4
+    # Adam, the paper's learning rate.
     optimizer_lr: float = 1e-4
     optimizer_betas: tuple[float, float] = (0.9, 0.999)
     optimizer_eps: float = 1e-8
     optimizer_weight_decay: float = 0.0
+    # Gradient-norm clip of lerobot-train.
     optimizer_grad_clip_norm: float = 10.0
+    # None: the paper's constant learning rate; a number: warm-up steps of a cosine decay (short CPU runs).
     scheduler_warmup_steps: int | None = None
-
+    # MIN_MAX only: the cost unnormalises positions with the action statistics' min and max.
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             "STATE": NormalizationMode.MIN_MAX,

@@ -5,5 +5,7 @@
 - `kinematics`: `PandaKinematics` (FK to the 9-D TCP pose, configuration validity).
 - `ik`: `TcpTargetTracker` (per control step) and `solve_ik` (to convergence), with mink.
 - `planning`: `JointSpacePlanner` (OMPL RRT / RRTConnect, dense re-check).
+- `arm_model`: what the policy knows of the arm without MuJoCo (the tracker's objective, `ArmModel`);
+  `arm_path`: the Panda's `ArmPathPredictor`, where the links go along a TCP plan (MuJoCo).
 - `tasks`: `sample_task` (start/goal poses and configurations).
 """

@@ -6,24 +6,31 @@ the links will be and how they move when the waypoint moves. `ArmPathPredictor.p
 waypoints from the arm's current configuration with one damped least-squares step of the tracker's
 objective per waypoint (its position and orientation costs, its weak pull to the nominal posture), and
 returns the link spheres' centres at every waypoint with the 3x3 map from a waypoint's position change to
-each centre's (J_sphere @ the step's position gain). Why not mink itself: one of its iterations (QP with
-daqp and configuration update) took 0.47 ms per waypoint here, ~15 ms for a 32-waypoint plan at every
-guided step; these 7x7 solves on MuJoCo's Jacobians took 2.4 ms for 32 waypoints (1.1 ms for 12), and
-over 31 waypoints 2-3 cm apart they stay within 0.01 rad of the tracker's joint path (tests/robot).
+each centre's (J_sphere @ the step's position gain). Why not mink itself: its QP per waypoint, at every
+guided step, costs several times these 7x7 solves on MuJoCo's Jacobians (the timings:
+docs/configuration.md, `arm_links`), which stay within 0.01 rad of the tracker's joint path over a plan
+(tests/robot checks it).
 
-``LINK_SPHERE_COUNTS`` / ``link_spheres(model)``: spheres over the collision hulls of links 2-6 (link 7 and the
-hand are rigid with the TCP: `policy.collision_cost` covers them in the TCP frame), fitted at load time so
-that every hull vertex lies inside a sphere of its link.
+``link_spheres(model)``: `arm_model.LINK_SPHERE_COUNTS` spheres over the collision hulls of links 2-6, fitted
+at load time so that every hull vertex lies inside a sphere of its link. `ArmPathPredictor` is the Panda's
+`arm_model.ArmModel`, the interface the policy's cost calls (`arm_model.panda_arm_model()` builds it).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import mujoco
 import numpy as np
 
-from lerobot_cape.robot.ik import POSITION_TOLERANCE, ROTATION_TOLERANCE
+from lerobot_cape.robot.arm_model import (
+    DAMPING,
+    LINK_SPHERE_COUNTS,
+    ORIENTATION_COST,
+    POSITION_COST,
+    POSITION_TOLERANCE,
+    POSTURE_COST,
+    ROTATION_TOLERANCE,
+    ArmPath,
+)
 from lerobot_cape.robot.panda_model import (
     HOME_QPOS,
     JOINT_LOWER,
@@ -32,14 +39,6 @@ from lerobot_cape.robot.panda_model import (
     load_panda_scene,
 )
 from lerobot_cape.rotations import rot6d_to_matrix
-
-# Spheres per link: with 4, the largest radius is 0.079 m (links 3-5; their hulls are 0.11 m thick),
-# with 3 it is 0.099 m.
-LINK_SPHERE_COUNTS: dict[str, int] = {f"robot_link{i}": 4 for i in range(2, 7)}
-# The tracker's objective (ik.TcpTargetTracker's defaults, as mink weighs them: squared costs of the TCP
-# position and orientation residuals and of the posture residual; damping, and the frame task's
-# Levenberg-Marquardt damping times its squared weighted residual, on the diagonal).
-POSITION_COST, ORIENTATION_COST, POSTURE_COST, DAMPING = 1.0, 0.5, 1e-4, 1e-3
 
 
 def _hull_vertices(model: mujoco.MjModel, body: str) -> np.ndarray:
@@ -90,16 +89,6 @@ def _rotation_error(target: np.ndarray, current: np.ndarray) -> np.ndarray:
     if angle < 1e-6:
         return axis / 2.0
     return axis * (angle / (2.0 * np.sin(angle))) if angle < np.pi - 1e-6 else axis
-
-
-@dataclass(frozen=True)
-class ArmPath:
-    """The link spheres along a plan: (N, S, 3) centres (m, world), (N, S, 3, 3) d centre / d waypoint
-    position, (N, 7) the predicted joint angles."""
-
-    centres: np.ndarray
-    position_maps: np.ndarray
-    joints: np.ndarray
 
 
 class ArmPathPredictor:

@@ -13,7 +13,7 @@ from lerobot.envs.factory import make_env_config
 
 import lerobot_cape  # noqa: F401  (registers `panda_clutter`)
 from lerobot_cape.envs.contacts import ContactMonitor
-from lerobot_cape.envs.layouts import (
+from lerobot_cape.envs.layout_generation import (
     BASE_KEEP_OUT,
     GOAL_KEEP_OUT,
     MIN_ROBOT_CLEARANCE,
@@ -21,12 +21,10 @@ from lerobot_cape.envs.layouts import (
     TARGET_KEEP_OUT,
     _straight_path_crosses,
     generate_layout,
-    get_layout,
-    layout_file,
-    load_layouts,
     straight_path_hits,
     write_layouts,
 )
+from lerobot_cape.envs.layouts import get_layout, layout_file, load_layouts
 from lerobot_cape.envs.mjcf import build_model
 from lerobot_cape.envs.panda_clutter_env import PandaClutterEnv
 from lerobot_cape.envs.scenes import (

@@ -1,4 +1,4 @@
-"""Speed of depth -> cloud on this machine: `python -m lerobot_cape.perception.benchmark`; prints figures,
+"""Speed of depth -> cloud on this machine: `python -m lerobot_cape.benchmarks.perception_speed`; prints figures,
 asserts nothing.
 
 A 640 x 480 depth frame of the bundled Panda among two obstacles, rendered in MuJoCo from the fixed scene
