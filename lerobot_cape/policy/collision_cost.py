@@ -16,9 +16,10 @@ import torch
 from torch import Tensor
 
 from lerobot_cape.constants import OBS_JOINTS
+from lerobot_cape.policy import work
 from lerobot_cape.policy.diffusion import PointCloud
 from lerobot_cape.policy.trajectory import linear_interpolate
-from lerobot_cape.robot.arm_path import ArmPathPredictor
+from lerobot_cape.robot.arm_model import ArmModel, panda_arm_model
 from lerobot_cape.rotations import rot6d_to_matrix_torch
 
 # The Panda hand in the TCP frame (z along the fingers towards their tips, y across the fingers; the
@@ -84,6 +85,8 @@ def nearest_obstacle_distance(centres: Tensor, point_cloud: PointCloud, within: 
         # Kept attached to `centres` so that a cost built on it still has a (zero) gradient.
         return centres[..., 0] * 0.0 + torch.inf
     points = point_cloud.points.to(centres.dtype)
+    work.count("nearest_queries")
+    work.count("nearest_points", centres.shape[0] * centres.shape[1])
     with torch.no_grad():
         bound = None if within is None else within + _BOUND_SLACK
         nearest_index = point_cloud.nearest_index().query(centres, bound).to(points.device)
@@ -99,19 +102,21 @@ def nearest_obstacle_distance(centres: Tensor, point_cloud: PointCloud, within: 
 class ArmLinkSpheres:
     """The arm's link spheres along whole plans, first order in the waypoint positions.
 
-    `robot.arm_path.ArmPathPredictor` walks each plan from the observation's joint angles
-    (`PointCloud.arm_joints`) and gives every link sphere's centre at every waypoint with the 3x3 map from
-    the waypoint's position to it; the centres of a nearby plan are that prediction moved by the maps, so
-    the cost's gradient turns a link's collision into a step of the waypoint (the tracker then moves the
-    link away). A prediction is kept with the cloud (`PointCloud.arm_paths`) and made again for a plan
-    once one of its waypoints has moved more than `trust_radius` (m) from the plan it was made for: a
-    1 cm move of a waypoint is predicted within 0.5 mm by the maps. Only the first `waypoints` waypoints
-    get links: they are what the arm reaches before the next few re-plans, which predict again from
-    the joint angles then (a prediction costs ~90 us per waypoint of Python and MuJoCo calls).
+    An `robot.arm_model.ArmModel` (the Panda's: `robot.arm_path.ArmPathPredictor`) walks each plan from
+    the observation's joint angles (`PointCloud.arm_joints`) and gives every link sphere's centre at every
+    waypoint with the 3x3 map from the waypoint's position to it; the centres of a nearby plan are that
+    prediction moved by the maps, so the cost's gradient turns a link's collision into a step of the
+    waypoint (the tracker then moves the link away). A prediction is kept with the cloud
+    (`PointCloud.arm_paths`) and made again for a plan once one of its waypoints has moved more than
+    `trust_radius` (m) from the plan it was made for: a 1 cm move of a waypoint is predicted within
+    0.5 mm by the maps. Only the first `waypoints` waypoints get links: they are what the arm reaches
+    before the next few re-plans, which predict again from the joint angles then (a prediction costs
+    ~90 us per waypoint of Python and MuJoCo calls).
     """
 
-    def __init__(self, waypoints: int = 12, trust_radius: float = 0.03):
-        self.predictor = ArmPathPredictor()
+    def __init__(self, waypoints: int = 12, trust_radius: float = 0.03, arm: ArmModel | None = None):
+        # Built here, not at import: the Panda's model needs MuJoCo, which only arm_links needs.
+        self.predictor = arm if arm is not None else panda_arm_model()
         self.radii = torch.as_tensor(self.predictor.radii, dtype=torch.float32)
         self.waypoints = waypoints
         self.trust_radius = trust_radius
@@ -135,6 +140,7 @@ class ArmLinkSpheres:
         anchor, centres, maps = point_cloud.arm_paths[key]
         stale = torch.linalg.vector_norm(positions.detach() - anchor, dim=-1).amax(dim=1) > self.trust_radius
         for row in stale.nonzero().flatten().tolist():
+            work.count("arm_predictions", poses.shape[1])
             path = self.predictor.predict(joints[row].cpu().double().numpy(), poses[row].detach().cpu().double().numpy())
             anchor[row] = positions[row].detach()
             centres[row] = torch.as_tensor(path.centres, dtype=poses.dtype)

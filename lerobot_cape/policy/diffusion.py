@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor, nn
 
+from lerobot_cape.policy import work
 from lerobot_cape.policy.nearest import NearestPointIndex
 
 
@@ -114,10 +115,16 @@ EpsModel = Callable[[Tensor, int, TaskContext], Tensor]
 GuidanceCost = Callable[[Tensor, PointCloud], Tensor]
 
 
-def clamp_boundary(tau: Tensor, start: Tensor, goal: Tensor | None) -> Tensor:
-    """Enforce the boundary constraints: tau[0] = s_s and, unless `goal` is None, tau[N-1] = s_g."""
+def clamp_boundary(tau: Tensor, start: Tensor, goal: Tensor | None, committed: Tensor | None = None) -> Tensor:
+    """Enforce the boundary constraints: tau[0] = s_s and, unless `goal` is None, tau[N-1] = s_g.
+
+    `committed` (B, d, dim): waypoints 1..d are clamped too, like the start (the committed prefix of
+    real-time chunking, which the robot executes whatever the rest of the plan becomes).
+    """
     tau = tau.clone()
     tau[:, 0] = start
+    if committed is not None:
+        tau[:, 1 : 1 + committed.shape[1]] = committed
     if goal is not None:
         tau[:, -1] = goal
     return tau
@@ -133,6 +140,7 @@ def guidance_gradient(mu: Tensor, cost: GuidanceCost, point_cloud: PointCloud) -
                            index=point_cloud.nearest_index(), arm_joints=point_cloud.arm_joints,
                            arm_paths=point_cloud.arm_paths)
         (gradient,) = torch.autograd.grad(cost(tau, cloud).sum(), tau)
+    work.count("cost_gradients")
     return gradient
 
 
@@ -149,18 +157,22 @@ def guided_denoising(
     clamp_goal: bool = True,
     clip_denoised: bool = True,
     gradient_preconditioner: Tensor | None = None,
+    committed: Tensor | None = None,
 ) -> Tensor:
     """Algorithm 1 (Guided Denoising for Motion Planning): tau_t at noise level t -> tau_0.
 
     `clamp_goal=False` clamps the start only (the DP+Guidance baseline, where the goal is conditioning).
+    `committed` (B, d, dim) clamps waypoints 1..d as the start is clamped (see `clamp_boundary`).
     `gradient_preconditioner` (d,) multiplies the gradient per pose dimension before the step (see
     `CapeConfig.guidance_space`); None takes the gradient w.r.t. the normalised trajectory as it is.
     """
     goal = context.goal if clamp_goal else None
-    tau = clamp_boundary(tau_t, context.start, goal)  # Algorithm 2, line 4, for any starting level
+    tau = clamp_boundary(tau_t, context.start, goal, committed)  # Algorithm 2, line 4, for any starting level
     for step in range(t, 0, -1):
         with torch.no_grad():
             epsilon = eps_model(tau, step, context)
+        work.count("network_calls")
+        work.count("network_rows", tau.shape[0])
         mu = schedule.posterior_mean(tau, step, epsilon, clip_denoised)  # line 2, the Background equation
         noise = schedule.sigmas[step] * torch.randn_like(mu) if step > 1 else torch.zeros_like(mu)
         if step <= chi and guidance_scale > 0:  # line 3
@@ -171,5 +183,5 @@ def guided_denoising(
             tau = mu + g + noise  # line 5, the guidance equation
         else:
             tau = mu + noise
-        tau = clamp_boundary(tau, context.start, goal)  # line 6
+        tau = clamp_boundary(tau, context.start, goal, committed)  # line 6
     return tau

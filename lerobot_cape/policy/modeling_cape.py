@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import numbers
 from collections import deque
 from importlib.resources import files
 from pathlib import Path
@@ -32,7 +33,6 @@ from lerobot_cape.policy.planning import (
     GuidedDenoiser,
     PriorQualityCheck,
     RecedingHorizonPlanner,
-    initial_planning,
 )
 from lerobot_cape.policy.trajectory import sample_start_points
 from lerobot_cape.policy.unet import ContextEncoder, TemporalUNet
@@ -47,6 +47,9 @@ class CapePolicy(PreTrainedPolicy):
     Rollout use (what the evaluation code reads):
       - `select_action(batch)` -> (B, 9) next end-effector target in the normalised space (the
         postprocessor unnormalises it).
+      - `predict_action_chunk(batch, inference_delay, prev_chunk_left_over)` -> (B, N-1, 9) the next plan
+        as a chunk under LeRobot's real-time chunking (its docstring has the contract); it shares the plan
+        and the timing lists below with `select_action` (use one or the other in a rollout).
       - `reset()` forgets the plan (the CAPE prior) and the state history; `config.planner` and the other
         inference settings are read again at every reset.
       - `planned_trajectory()` -> the current plan (B, N, 9) in world units, or None before the first plan.
@@ -111,6 +114,7 @@ class CapePolicy(PreTrainedPolicy):
 
     def reset(self) -> None:
         self._history: deque[Tensor] = deque(maxlen=self.config.history_length)
+        check = self.model.prior_quality_check()
         self._planner = RecedingHorizonPlanner(
             method=self.config.planner,
             denoiser=self.model.denoiser(),
@@ -119,8 +123,8 @@ class CapePolicy(PreTrainedPolicy):
             delta=self.config.delta,
             prior_resampling=self.config.prior_resampling,
             plan_candidates=self.config.plan_candidates,
-            check=self.model.prior_quality_check(),
-            ladder=self.model.escalation_ladder(),
+            check=check,
+            ladder=self.model.escalation_ladder(check),
             first_plan_wall_times=self.first_plan_wall_times,
             refinement_wall_times=self.refinement_wall_times,
             first_plan_rungs=self.first_plan_rungs,
@@ -133,15 +137,66 @@ class CapePolicy(PreTrainedPolicy):
             return loss, None
         return loss.mean(), None
 
+    def supports_rtc(self) -> bool:
+        """LeRobot's real-time chunking engine (`lerobot-rollout --inference.type=rtc`) may drive this policy."""
+        return True
+
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """A fresh plan (waypoints 1..N-1, normalised) for the observation alone, without rollout state."""
-        context, point_cloud = self._observe(batch, history=None)
-        tau_0 = initial_planning(
-            self.model.denoiser(), context, point_cloud, self.config.horizon,
-            clamp_goal=self.config.planner != "dp_guidance",
-        )
-        return tau_0[:, 1:]
+    def predict_action_chunk(
+        self,
+        batch: dict[str, Tensor],
+        inference_delay: int = 0,
+        prev_chunk_left_over: Tensor | None = None,
+        **kwargs,
+    ) -> Tensor:
+        """The next plan as an action chunk (B, N-1, 9), normalised: waypoints 1..N-1 (waypoint 0 is the
+        observed state), one waypoint per control period (0.1 s for `panda_clutter`), the goal last.
+
+        The contract of LeRobot's real-time chunking (`lerobot.rollout.inference.rtc`), which calls it with
+        the latency tracker's delay and its action queue's `get_left_over()`:
+
+        - `inference_delay` d (0 <= d < N-1): control periods this call is expected to take. The robot
+          executes d waypoints meanwhile, so the chunk's first d waypoints are the committed prefix (the
+          queue then drops them); the plan for waypoints d+1.. starts from the committed prefix's end.
+        - `prev_chunk_left_over` (T, 9) or (B, T, 9), normalised (the space this method returns): the
+          not yet executed rest of the previous chunk, waypoint 1 of the new plan first. Its first d rows
+          are the committed prefix: returned unchanged as the chunk's first d waypoints. Trailing
+          all-zero rows are LeRobot's padding (to `rtc.execution_horizon`), not waypoints; where the
+          left-over runs out before d, the arm holds its last target, and so does the committed prefix.
+          A left-over that is a slice of the last chunk this policy returned (LeRobot's queue keeps exact
+          copies) continues along that chunk past the end of the left-over; any other is taken as it is.
+        - None: nothing is committed (the arm holds still for the d periods). The first call after
+          `reset()` plans from noise; a later call without a left-over is Algorithm 2's re-plan after m
+          executed waypoints of the previous chunk (the plan `select_action` would make).
+
+        How each planner plans (`config.planner`), always with best-of-K (`plan_candidates`) for plans
+        from noise and, with `prior_check`, the prior-quality check and its escalation, as `select_action`:
+        "cape" refines its previous plan (its last chunk, else a left-over of another origin): the
+        committed prefix is clamped in the prior like the start (committed-prefix inpainting, Real-Time
+        Chunking, Black et al. 2025), the previous plan's rest from the prefix's end to the goal is
+        resampled (`prior_resampling`), re-noised to delta and denoised with guidance
+        (`planning.refine_with_committed_prefix`); with no previous plan it plans from noise. "mpd",
+        "mpd_refine" and "dp_guidance" plan from noise with the committed prefix clamped ("mpd" re-plans
+        whenever called: its own schedule calls once per episode). The check starts after the committed
+        prefix, which no plan can change.
+
+        State: the returned plan becomes the current plan (`planned_trajectory()`, the next call's prior);
+        `reset()` forgets it. The state history (`history_length`) grows by one state per call. Bad
+        input (a negative delay, d >= N-1, a left-over of another shape or with NaN/inf) raises a
+        ValueError naming the argument.
+        """
+        delay = _require_inference_delay(inference_delay, self.config.horizon)
+        state = batch.get(OBS_STATE)
+        left_over = _require_left_over(prev_chunk_left_over, len(state) if isinstance(state, Tensor) else None,
+                                       self.config.pose_dim)
+        context, point_cloud = self._observe(batch, history=self._history)
+        if self._planner.needs_first_plan:
+            validate_goal_differs_from_start(
+                self.model.unnormalize(context.start), self.model.unnormalize(context.goal)
+            )
+        if left_over is not None:
+            left_over = left_over.to(device=context.start.device, dtype=context.start.dtype)
+        return self._planner.next_chunk(context, point_cloud, delay, left_over)[:, 1:].clone()
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
@@ -265,6 +320,41 @@ def _check_summary(c: CapeConfig) -> str:
             f"{c.escalation_candidates} candidates per rung")
 
 
+def _require_inference_delay(inference_delay, horizon: int) -> int:
+    """RTC's delay d: an integer 0 <= d < N - 1, so that the chunk (N - 1 waypoints) plans at least one."""
+    if isinstance(inference_delay, bool) or not isinstance(inference_delay, numbers.Integral) or not (
+        0 <= inference_delay < horizon - 1
+    ):
+        raise ValueError(
+            f"inference_delay: expected an integer 0 <= d < {horizon - 1} (the chunk's length, horizon - 1), "
+            f"got {inference_delay!r}"
+        )
+    return int(inference_delay)
+
+
+def _require_left_over(left_over, batch_size: int | None, pose_dim: int) -> Tensor | None:
+    """RTC's prev_chunk_left_over as (B, T, pose_dim): a (T, pose_dim) one is a batch of one."""
+    if left_over is None:
+        return None
+    if not isinstance(left_over, Tensor):
+        raise ValueError(f"prev_chunk_left_over: expected a tensor (T, {pose_dim}) or None, got "
+                         f"{type(left_over).__name__}")
+    given = tuple(left_over.shape)
+    if left_over.dim() == 2 and batch_size in (1, None):
+        left_over = left_over.unsqueeze(0)
+    expected_batch = left_over.shape[0] if batch_size is None else batch_size
+    if left_over.dim() != 3 or left_over.shape[0] != expected_batch or left_over.shape[-1] != pose_dim:
+        raise ValueError(
+            f"prev_chunk_left_over: expected shape (T, {pose_dim}) or ({expected_batch}, T, {pose_dim}) (the "
+            f"batch's size), got {given}"
+        )
+    if not left_over.is_floating_point():
+        raise ValueError(f"prev_chunk_left_over: expected floating-point waypoints, got dtype {left_over.dtype}")
+    if not torch.isfinite(left_over).all():
+        raise ValueError("prev_chunk_left_over: expected finite waypoints, got NaN or inf")
+    return left_over
+
+
 def _require_readable_processor_files(directory: Path) -> None:
     """Each saved processor file of a local checkpoint (policy_preprocessor.json and its state files) parses."""
     for path in sorted(directory.glob("policy_*processor*")) if directory.is_dir() else []:
@@ -382,14 +472,14 @@ class CapeModel(nn.Module):
             points_per_segment=c.prior_check_points_per_segment, margin=c.prior_check_margin,
         )
 
-    def escalation_ladder(self) -> EscalationLadder | None:
-        """The rungs climbed when the check fires (None without `prior_check`)."""
+    def escalation_ladder(self, check: PriorQualityCheck | None = None) -> EscalationLadder | None:
+        """The rungs climbed when `check` (a new one if None) fires (None without `prior_check`)."""
         c = self.config
         if not c.prior_check:
             return None
         levels = tuple(d for d in c.escalation_deltas if d > c.delta and d < c.num_diffusion_steps)
         levels += (c.num_diffusion_steps,) if c.escalation_fresh else ()
-        return EscalationLadder(self.prior_quality_check(), levels, c.escalation_candidates)
+        return EscalationLadder(check or self.prior_quality_check(), levels, c.escalation_candidates)
 
     def metric_preconditioner(self) -> Tensor:
         """(2 / span)^2 per dimension: turns the gradient w.r.t. the normalised trajectory into the step

@@ -8,6 +8,12 @@ waypoints 1..m.
 Beyond the paper (its Conclusion leaves "how to determine prior quality" open): a prior-quality check
 after each plan (`PriorQualityCheck`) and, when it fires, an escalation ladder of batched candidates,
 re-noised priors at higher levels first, then fresh plans from noise (`RecedingHorizonPlanner`).
+
+Real-time chunking (LeRobot's `--inference.type=rtc`, `RecedingHorizonPlanner.next_chunk`): the robot
+keeps executing the previous plan while the next one is computed, so the next plan's first d waypoints
+are committed (`CommittedPrefix`). They are clamped like the start, the committed-prefix inpainting of
+Real-Time Chunking (Black, Galliker, Levine 2025); CAPE refines the rest of its prior from the committed
+prefix's end (`refine_with_committed_prefix`), the other planners plan it from noise.
 """
 
 from __future__ import annotations
@@ -44,21 +50,36 @@ class GuidedDenoiser:
     gradient_preconditioner: Tensor | None = None
 
     def __call__(
-        self, tau_t: Tensor, t: int, context: TaskContext, point_cloud: PointCloud, clamp_goal: bool = True
+        self,
+        tau_t: Tensor,
+        t: int,
+        context: TaskContext,
+        point_cloud: PointCloud,
+        clamp_goal: bool = True,
+        committed: Tensor | None = None,
     ) -> Tensor:
         return guided_denoising(
             tau_t, t, self.chi, context, self.eps_model, point_cloud, self.cost, self.guidance_scale,
             self.schedule, clamp_goal=clamp_goal, clip_denoised=self.clip_denoised,
-            gradient_preconditioner=self.gradient_preconditioner,
+            gradient_preconditioner=self.gradient_preconditioner, committed=committed,
         )
 
 
 def initial_planning(
-    denoiser: GuidedDenoiser, context: TaskContext, point_cloud: PointCloud, horizon: int, clamp_goal: bool = True
+    denoiser: GuidedDenoiser,
+    context: TaskContext,
+    point_cloud: PointCloud,
+    horizon: int,
+    clamp_goal: bool = True,
+    committed: Tensor | None = None,
 ) -> Tensor:
-    """Algorithm 2, lines 4-6: tau_T ~ N(0, I) with the boundary set, then T guided denoising steps."""
+    """Algorithm 2, lines 4-6: tau_T ~ N(0, I) with the boundary set, then T guided denoising steps.
+
+    `committed` (B, d, dim): waypoints 1..d clamped as well (a plan from noise under real-time chunking).
+    """
     tau_T = torch.randn(context.start.shape[0], horizon, context.start.shape[-1], device=context.start.device)
-    return denoiser(tau_T, denoiser.schedule.num_diffusion_steps, context, point_cloud, clamp_goal=clamp_goal)
+    return denoiser(tau_T, denoiser.schedule.num_diffusion_steps, context, point_cloud, clamp_goal=clamp_goal,
+                    committed=committed)
 
 
 def prior_seeded_refinement(
@@ -68,7 +89,7 @@ def prior_seeded_refinement(
     delta: int,
     context: TaskContext,
     point_cloud: PointCloud,
-    prior_resampling: str = "interpolate",
+    prior_resampling: str = "pad",
 ) -> Tensor:
     """Algorithm 2, lines 9-12: re-noise the unexecuted rest of tau_0 to level delta and denoise from there.
 
@@ -87,6 +108,83 @@ def prior_seeded_refinement(
         tau_tilde_0 = linear_interpolate(points, horizon)
     tau_tilde_delta = denoiser.schedule.q_sample(tau_tilde_0, delta, torch.randn_like(tau_tilde_0))
     return denoiser(tau_tilde_delta, delta, context, point_cloud)
+
+
+@dataclass
+class CommittedPrefix:
+    """Real-time chunking's committed prefix: waypoints 1..d of the next plan, which the robot executes
+    while the plan is computed, and the prior the CAPE refinement starts from.
+
+    Attributes:
+        waypoints: (B, d, dim) normalised, d >= 0; clamped in every plan like the start.
+        prior: (B, N, dim) tau_tilde_0 of Algorithm 2 with the committed waypoints in place: the start,
+            the committed waypoints, then the previous plan's rest resampled from the committed prefix's
+            end to the goal (`committed_prior`); None where there is no previous plan (plan from noise).
+    """
+
+    waypoints: Tensor
+    prior: Tensor | None = None
+
+    @property
+    def length(self) -> int:
+        return self.waypoints.shape[1]
+
+    def repeated(self, k: int) -> CommittedPrefix:
+        """Each environment's prefix repeated k times (rows b*k .. b*k+k-1), as `repeat_candidates`."""
+        prior = None if self.prior is None else self.prior.repeat_interleave(k, dim=0)
+        return CommittedPrefix(self.waypoints.repeat_interleave(k, dim=0), prior)
+
+
+def committed_prior(
+    start: Tensor, committed: Tensor, rest: Tensor, goal: Tensor, horizon: int, prior_resampling: str = "pad"
+) -> Tensor:
+    """tau_tilde_0 (N, dim) for one environment: [s_s', committed (d), resampled tail], the tail being the
+    points (end of the committed prefix, rest, s_g') brought to N - d waypoints as Algorithm 2 brings its
+    (s_s', rest, s_g') to N (`prior_resampling`, see `prior_seeded_refinement`). With d = 0 this is
+    Algorithm 2's prior; the committed waypoints are never moved by the resampling.
+
+    Args:
+        start: (dim,) s_s', the current state. committed: (d, dim). rest: (R, dim) the previous plan's
+        waypoints after the committed ones, the goal excluded (R may be 0). goal: (dim,) s_g'.
+    """
+    d = committed.shape[0]
+    anchor = committed[-1:] if d else start.unsqueeze(0)
+    points = torch.cat([anchor, rest, goal.unsqueeze(0)]).unsqueeze(0)
+    if prior_resampling == "pad":
+        tail = resample_to_horizon(points, torch.tensor([points.shape[1]], device=points.device), horizon - d)
+    else:
+        tail = linear_interpolate(points, horizon - d)
+    return torch.cat([start.unsqueeze(0), committed, tail[0, 1:]])
+
+
+def refine_with_committed_prefix(
+    denoiser: GuidedDenoiser, prefix: CommittedPrefix, delta: int, context: TaskContext, point_cloud: PointCloud
+) -> Tensor:
+    """Algorithm 2, lines 9-12, with a committed prefix: tau_tilde_0 (`prefix.prior`: the start and the
+    committed waypoints, then the previous plan's rest from the prefix's end to the goal) is re-noised to
+    level delta and denoised with guidance, the start, the committed waypoints and the goal clamped at
+    every step (committed-prefix inpainting, Real-Time Chunking). d = 0 is Algorithm 2's refinement."""
+    tau_tilde_0 = prefix.prior
+    tau_tilde_delta = denoiser.schedule.q_sample(tau_tilde_0, delta, torch.randn_like(tau_tilde_0))
+    return denoiser(tau_tilde_delta, delta, context, point_cloud, committed=prefix.waypoints)
+
+
+def without_padding(rows: Tensor) -> Tensor:
+    """(T, d) -> its rows up to the last one that is not all zero: LeRobot's RTC engine pads the left-over
+    chunk with zero rows, and a plan's waypoint is never exactly the middle of every normalised range."""
+    real = rows.ne(0).any(dim=-1).nonzero()
+    return rows[: int(real.max()) + 1] if len(real) else rows[:0]
+
+
+def offset_in(chunk: Tensor, rows: Tensor) -> int | None:
+    """The first j with chunk[j : j + len(rows)] == rows exactly (LeRobot's queue keeps exact copies of a
+    returned chunk), None if there is none or `rows` is empty."""
+    if not len(rows):
+        return None
+    for j in range(len(chunk) - len(rows) + 1):
+        if torch.equal(chunk[j : j + len(rows)], rows):
+            return j
+    return None
 
 
 def repeat_cloud(point_cloud: PointCloud, k: int) -> PointCloud:
@@ -144,14 +242,22 @@ class PriorQualityCheck:
                                                       self.points_per_segment))
         return overlaps
 
-    def prefix_penetration(self, tau: Tensor, point_cloud: PointCloud) -> Tensor:
-        """(B,) the deepest overlap (m) of the spheres with the cloud along the checked prefix."""
-        overlaps = self.penetration(tau, point_cloud, min(self.waypoints, tau.shape[1] - 1))
-        return torch.stack([overlap.amax(dim=(1, 2)) for overlap in overlaps]).amax(dim=0)
+    def prefix_penetration(self, tau: Tensor, point_cloud: PointCloud, committed: int = 0) -> Tensor:
+        """(B,) the deepest overlap (m) of the spheres with the cloud along the checked prefix.
 
-    def fires(self, tau: Tensor, point_cloud: PointCloud) -> Tensor:
-        """(B,) True where the plan's next prefix is still in collision."""
-        return self.prefix_penetration(tau, point_cloud) > 0
+        `committed`: segments the robot executes whatever the plan (a committed prefix): the checked
+        `waypoints` segments start after them, since no plan could change them.
+        """
+        overlaps = self.penetration(tau, point_cloud, min(committed + self.waypoints, tau.shape[1] - 1))
+        first = committed * self.points_per_segment
+        return torch.stack([
+            overlap[:, first:].amax(dim=(1, 2)) if overlap.shape[1] > first else overlap.new_zeros(len(overlap))
+            for overlap in overlaps
+        ]).amax(dim=0)
+
+    def fires(self, tau: Tensor, point_cloud: PointCloud, committed: int = 0) -> Tensor:
+        """(B,) True where the plan's next prefix (after `committed` segments) is still in collision."""
+        return self.prefix_penetration(tau, point_cloud, committed) > 0
 
     def plan_cost(self, tau: Tensor, point_cloud: PointCloud) -> Tensor:
         """(B,) overlap (m) summed over samples along the whole plan: the candidates' ranking cost."""
@@ -193,16 +299,25 @@ def batched_candidates(
     m: int = 0,
     prior_resampling: str = "pad",
     clamp_goal: bool = True,
+    prefix: CommittedPrefix | None = None,
 ) -> Tensor:
     """(B, k, N, d) candidates from ONE batched pass of Algorithm 1 over B * k trajectories.
 
     `level` = T draws fresh plans from Gaussian noise (Algorithm 2, lines 4-6); a lower level re-noises
     `tau_prior`'s unexecuted rest (after its first m executed waypoints) to that level as the CAPE
-    refinement does (lines 9-12), each candidate with its own noise.
+    refinement does (lines 9-12), each candidate with its own noise. With a committed `prefix` (real-time
+    chunking) its waypoints are clamped in every candidate and a lower level re-noises `prefix.prior`
+    (`refine_with_committed_prefix`); `tau_prior` and `m` are then unused.
     """
     batch = context.start.shape[0]
     context_k, cloud_k = repeat_candidates(context, point_cloud, k)
-    if level == denoiser.schedule.num_diffusion_steps or tau_prior is None:
+    if prefix is not None:
+        prefix_k = prefix.repeated(k)
+        if level == denoiser.schedule.num_diffusion_steps or prefix.prior is None:
+            plans = initial_planning(denoiser, context_k, cloud_k, horizon, clamp_goal, prefix_k.waypoints)
+        else:
+            plans = refine_with_committed_prefix(denoiser, prefix_k, level, context_k, cloud_k)
+    elif level == denoiser.schedule.num_diffusion_steps or tau_prior is None:
         plans = initial_planning(denoiser, context_k, cloud_k, horizon, clamp_goal=clamp_goal)
     else:
         prior_k = tau_prior.repeat_interleave(k, dim=0)
@@ -236,27 +351,32 @@ class EscalationLadder:
         m: int,
         prior_resampling: str,
         clamp_goal: bool,
+        prefix: CommittedPrefix | None = None,
     ) -> tuple[Tensor, int]:
         """The plan to follow (B, N, d) and how many rungs were climbed (0: the check did not fire).
 
-        `tau_prior` None (a plan from noise, not a CAPE refinement) skips the rungs below T.
+        `tau_prior` None (a plan from noise, not a CAPE refinement) skips the rungs below T. With a
+        committed `prefix` the check starts after it, every candidate keeps it, and the rungs below T
+        re-noise `prefix.prior` (skipped where it is None).
         """
-        fired = self.check.fires(tau, point_cloud)
+        committed = 0 if prefix is None else prefix.length
+        refines = tau_prior is not None if prefix is None else prefix.prior is not None
+        fired = self.check.fires(tau, point_cloud, committed)
         rungs = 0
         T = denoiser.schedule.num_diffusion_steps
         for level in self.levels:
             if not fired.any():
                 break
-            if tau_prior is None and level < T:
+            if not refines and level < T:
                 continue
             rungs += 1
             candidates = batched_candidates(
                 denoiser, context, point_cloud, self.candidates, level, tau.shape[1], tau_prior, m,
-                prior_resampling, clamp_goal,
+                prior_resampling, clamp_goal, prefix,
             )
             best = best_of_candidates(torch.cat([tau.unsqueeze(1), candidates], dim=1), self.check, point_cloud)
             tau = torch.where(fired.view(-1, 1, 1), best, tau)
-            fired = self.check.fires(tau, point_cloud)
+            fired = self.check.fires(tau, point_cloud, committed)
         return tau, rungs
 
 
@@ -283,7 +403,7 @@ class RecedingHorizonPlanner:
     horizon: int
     m: int
     delta: int
-    prior_resampling: str = "interpolate"
+    prior_resampling: str = "pad"
     plan_candidates: int = 1
     check: PriorQualityCheck | None = None
     ladder: EscalationLadder | None = None
@@ -310,24 +430,91 @@ class RecedingHorizonPlanner:
         self.next_waypoint += 1
         return target
 
-    def _from_noise(self, context: TaskContext, point_cloud: PointCloud) -> Tensor:
+    def next_chunk(
+        self, context: TaskContext, point_cloud: PointCloud, delay: int, left_over: Tensor | None
+    ) -> Tensor:
+        """The next plan (B, N, d) under real-time chunking; it becomes the current plan.
+
+        Waypoints 1..`delay` are the committed prefix (`committed_prefix`): what the robot executes while
+        this plan is computed. "cape" refines its prior from the prefix's end (`refine_with_committed_prefix`)
+        when there is a previous plan, the other planners (and CAPE's first plan) plan from noise with
+        the prefix clamped; best-of-K, the check and the escalation ladder apply as in `next_target`.
+        """
+        prefix = self.committed_prefix(context, delay, left_over)
+        first = self.tau_0 is None
+        begin = time.perf_counter()
+        if self.method == "cape" and prefix.prior is not None:
+            tau = refine_with_committed_prefix(self.denoiser, prefix, self.delta, context, point_cloud)
+        else:
+            prefix = CommittedPrefix(prefix.waypoints)  # a plan from noise has no prior to re-noise
+            tau = self._from_noise(context, point_cloud, prefix)
+        rungs = self.first_plan_rungs if first else self.refinement_rungs
+        tau = self._escalated(tau, rungs, context, point_cloud, tau_prior=None, prefix=prefix)
+        (self.first_plan_wall_times if first else self.refinement_wall_times).append(time.perf_counter() - begin)
+        self.tau_0, self.next_waypoint = tau, 1
+        return tau
+
+    def committed_prefix(self, context: TaskContext, delay: int, left_over: Tensor | None) -> CommittedPrefix:
+        """The committed prefix of `delay` waypoints and the prior behind it, per environment.
+
+        `left_over` (B, T, d) (or None: nothing queued, the arm holds still) is what is queued for the
+        arm, waypoint 1 of the next plan first; trailing all-zero rows are LeRobot's padding. A left-over
+        that is a slice of the current plan continues along it (the robot's queue holds the whole
+        chunk, the left-over may be cut short); where the queue runs out the arm holds its last target.
+        The previous plan is the current plan (without a left-over: after m executed waypoints, as
+        Algorithm 2 re-plans), else a left-over of another origin; with neither the prior is None.
+        """
+        waypoints, priors = [], []
+        for b in range(len(context.start)):
+            start, goal = context.start[b], context.goal[b]
+            plan = None if self.tau_0 is None else self.tau_0[b]
+            if left_over is None:
+                queued = start.new_zeros(0, start.shape[-1])
+                rest = None if plan is None else plan[self.m + 1 : -1]
+            else:
+                queued = without_padding(left_over[b])
+                offset = None if plan is None else offset_in(plan[1:], queued)
+                if offset is not None:
+                    queued = plan[1 + offset :]
+                    rest = queued[delay:-1]  # the plan's last waypoint is the goal, added again below
+                else:
+                    rest = None if plan is None and not len(queued) else queued[delay:]
+            hold = (queued[-1] if len(queued) else start).expand(max(delay - len(queued), 0), -1)
+            committed = torch.cat([queued[:delay], hold])
+            waypoints.append(committed)
+            if rest is not None:
+                priors.append(committed_prior(start, committed, rest, goal, self.horizon, self.prior_resampling))
+        prior = torch.stack(priors) if len(priors) == len(waypoints) else None
+        return CommittedPrefix(torch.stack(waypoints), prior)
+
+    def _from_noise(
+        self, context: TaskContext, point_cloud: PointCloud, prefix: CommittedPrefix | None = None
+    ) -> Tensor:
         clamp_goal = self.method != "dp_guidance"
+        committed = None if prefix is None else prefix.waypoints
         if self.plan_candidates == 1:
-            return initial_planning(self.denoiser, context, point_cloud, self.horizon, clamp_goal=clamp_goal)
+            return initial_planning(self.denoiser, context, point_cloud, self.horizon, clamp_goal=clamp_goal,
+                                    committed=committed)
         candidates = batched_candidates(
             self.denoiser, context, point_cloud, self.plan_candidates, self.denoiser.schedule.num_diffusion_steps,
-            self.horizon, clamp_goal=clamp_goal,
+            self.horizon, clamp_goal=clamp_goal, prefix=prefix,
         )
         return best_of_candidates(candidates, self.check, point_cloud)
 
     def _escalated(
-        self, tau: Tensor, rungs: list[int], context: TaskContext, point_cloud: PointCloud, tau_prior: Tensor | None
+        self,
+        tau: Tensor,
+        rungs: list[int],
+        context: TaskContext,
+        point_cloud: PointCloud,
+        tau_prior: Tensor | None,
+        prefix: CommittedPrefix | None = None,
     ) -> Tensor:
         if self.ladder is None:
             return tau
         tau, climbed = self.ladder.climb(
             tau, self.denoiser, context, point_cloud, tau_prior, self.m, self.prior_resampling,
-            clamp_goal=self.method != "dp_guidance",
+            clamp_goal=self.method != "dp_guidance", prefix=prefix,
         )
         rungs.append(climbed)
         return tau

@@ -67,7 +67,17 @@ def test_both_ompl_rows_run_the_table_with_plan_times_and_every_method_reports_p
 def test_refining_methods_report_a_refinement_frequency_and_mpd_does_not(smoke_results):
     table = json.loads((smoke_results / "results.json").read_text())["table_one"]
     assert table["MPD"]["hz"] is None
-    assert table["CAPE"]["hz"] is None or table["CAPE"]["hz"] > 0  # None only if every episode ended at once
+    config = smoke_results / "train" / "checkpoints" / "last" / "pretrained_model" / "config.json"
+    m = json.loads(config.read_text())["m"]
+    cape = [json.loads(line) for path in (smoke_results / "episodes").glob("table-*.jsonl")
+            for line in path.read_text().splitlines() if json.loads(line)["method"] == "CAPE"]
+    # select_action plans at the first step and refines after every m executed waypoints.
+    assert [len(r["refinement_s"]) for r in cape] == [(r["steps"] - 1) // m for r in cape]
+    refinements = [t for r in cape for t in r["refinement_s"]]
+    if refinements:
+        assert table["CAPE"]["hz"] == pytest.approx(len(refinements) / sum(refinements))
+    else:
+        assert table["CAPE"]["hz"] is None
     markdown = (smoke_results / "results.md").read_text()
     assert "| CAPE |" in markdown and "| CAPE (paper) |" in markdown
     assert "## Collisions: hand or arm" in markdown

@@ -139,13 +139,14 @@ def test_missing_mask_means_every_point_is_real(make_policy, tiny_dataset_stats)
     torch.testing.assert_close(rollout(policy, without_mask, steps=1)[0], with_mask_action)
 
 
-def test_predict_action_chunk_returns_a_fresh_plan_without_touching_the_rollout(make_policy, tiny_dataset_stats):
+def test_predict_action_chunk_returns_the_plan_after_the_current_state_and_keeps_it(make_policy, tiny_dataset_stats):
     policy = make_policy()
     preprocessor, _ = make_cape_pre_post_processors(policy.config, dataset_stats=stats_of(policy))
     with torch.inference_mode():
         chunk = policy.predict_action_chunk(preprocessor(task_in_workspace(tiny_dataset_stats, batch=2)))
     assert chunk.shape == (2, policy.config.horizon - 1, 9)
-    assert policy.planned_trajectory() is None
+    # The RTC contract (tests/policy/test_rtc.py): the chunk is the current plan's waypoints 1..N-1.
+    torch.testing.assert_close(policy.planned_trajectory()[:, 1:], policy.model.unnormalize(chunk))
 
 
 def test_a_different_batch_size_mid_rollout_asks_for_reset(make_policy, tiny_dataset_stats):

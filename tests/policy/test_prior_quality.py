@@ -229,9 +229,12 @@ def _rollout_targets(planner: str, space: str, scale: float) -> list:
 @pytest.mark.parametrize(("space", "scale"), [("normalized", 0.2), ("metric", 0.05)])
 def test_the_papers_planners_reproduce_their_outputs_from_before_the_new_options_exactly(planner, space, scale):
     # The reference was written by the code of commit ebc2134, before the check, the ladder, best-of-K
-    # and the hand's spheres existed; with those options off every target must be bit-identical.
+    # and the hand's spheres existed; with those options off every target must be the same. To the last
+    # float32 bits only on the torch build that wrote it: another build's CPU kernels round differently
+    # (torch 2.11 differs by up to 1e-6 in a normalised target), while any change of the algorithm moves a
+    # target by orders of magnitude more.
     reference = json.loads(REFERENCE.read_text())[f"{planner}-{space}"]
-    assert _rollout_targets(planner, space, scale) == reference
+    np.testing.assert_allclose(_rollout_targets(planner, space, scale), reference, rtol=0, atol=1e-5)
 
 
 @pytest.mark.parametrize(("field", "value", "message"), [

@@ -1,0 +1,252 @@
+"""CAPE under LeRobot's real-time chunking (`lerobot-rollout --inference.type=rtc`): `predict_action_chunk`
+with `inference_delay` and `prev_chunk_left_over`, driven by LeRobot's own RTC action queue and latency
+tracker through the MuJoCo env."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from lerobot.policies.factory import make_pre_post_processors
+from lerobot.policies.rtc import ActionQueue, LatencyTracker, RTCConfig
+from lerobot.rollout.inference.rtc import _normalize_prev_actions_length, supports_rtc_inference
+
+from lerobot_cape.constants import ACTION, OBS_GOAL, OBS_STATE
+from lerobot_cape.envs.panda_clutter_env import CONTROL_PERIOD, PandaClutterEnv
+from lerobot_cape.policy.diffusion import TaskContext
+from lerobot_cape.policy.modeling_cape import CapePolicy
+from lerobot_cape.policy.processor_cape import make_cape_pre_post_processors
+
+from .helpers import NetworkPassCounter, stats_of, task_in_workspace, tiny_config
+
+PLANNERS = ["cape", "mpd_refine", "mpd", "dp_guidance"]
+
+
+def _chunk(policy, observation, delay=0, left_over=None):
+    preprocessor, _ = make_cape_pre_post_processors(policy.config, dataset_stats=stats_of(policy))
+    return policy.predict_action_chunk(preprocessor(dict(observation)), inference_delay=delay,
+                                       prev_chunk_left_over=left_over)
+
+
+def test_a_cape_policy_qualifies_for_lerobots_rtc_engine(make_policy):
+    assert supports_rtc_inference(make_policy())
+
+
+@pytest.mark.parametrize("planner", PLANNERS)
+@pytest.mark.parametrize("delay", [1, 4])
+def test_the_committed_prefix_is_the_left_overs_first_waypoints_and_the_start_stays_clamped(
+    make_policy, tiny_dataset_stats, planner, delay
+):
+    policy = make_policy(planner=planner)
+    observation = task_in_workspace(tiny_dataset_stats)
+    first = _chunk(policy, observation)
+    horizon = policy.config.horizon
+    assert first.shape == (1, horizon - 1, 9)
+    # As LeRobot's queue hands it over: 2 waypoints consumed, the rest cut to execution_horizon = 10 rows.
+    left_over = first[0, 2:12].clone()
+    chunk = _chunk(policy, observation, delay, left_over)
+    assert chunk.shape == (1, horizon - 1, 9) and torch.isfinite(chunk).all()
+    assert torch.equal(chunk[0, :delay], left_over[:delay])
+    plan = policy.planned_trajectory()
+    torch.testing.assert_close(plan[:, 0], observation[OBS_STATE], atol=1e-5, rtol=0)
+    torch.testing.assert_close(plan[:, 1:], policy.model.unnormalize(chunk))
+    if planner != "dp_guidance":  # the goal is conditioning there, not clamped
+        torch.testing.assert_close(plan[:, -1], observation[OBS_GOAL],
+                                   atol=1e-5, rtol=0)
+
+
+def test_a_left_over_from_another_source_is_committed_as_given(make_policy, tiny_dataset_stats):
+    policy = make_policy(planner="cape")
+    observation = task_in_workspace(tiny_dataset_stats)
+    foreign = _chunk(make_policy(planner="mpd"), observation)[0, :6]
+    chunk = _chunk(policy, observation, 3, foreign)
+    assert torch.equal(chunk[0, :3], foreign[:3])
+
+
+def test_the_cape_prior_continues_along_the_previous_chunk_past_a_cut_left_over(make_policy, tiny_dataset_stats):
+    policy = make_policy(planner="cape", prior_resampling="pad")
+    observation = task_in_workspace(tiny_dataset_stats)
+    preprocessor, _ = make_cape_pre_post_processors(policy.config, dataset_stats=stats_of(policy))
+    batch = preprocessor(dict(observation))
+    first = policy.predict_action_chunk(batch)
+    context = TaskContext(start=batch[OBS_STATE], goal=batch[OBS_GOAL], history=batch[OBS_STATE].unsqueeze(1))
+    prefix = policy._planner.committed_prefix(context, 4, first[:, 3:8].clone())  # 5 rows: cut short
+    # The committed waypoints, then the previous chunk's rest to its goal: nothing of it is lost or moved.
+    assert torch.equal(prefix.waypoints, first[:, 3:7])
+    assert torch.equal(prefix.prior[:, 1 : 1 + first.shape[1] - 3], first[:, 3:])
+    assert torch.equal(prefix.prior[:, 0], context.start)
+
+
+def test_lerobots_zero_padding_is_not_a_waypoint_and_the_arm_holds_where_the_queue_runs_out(
+    make_policy, tiny_dataset_stats
+):
+    policy = make_policy(planner="mpd_refine")
+    observation = task_in_workspace(tiny_dataset_stats)
+    foreign = _chunk(make_policy(planner="mpd"), observation)[0, :2]
+    padded = _normalize_prev_actions_length(foreign, target_steps=10)  # LeRobot's own padding
+    chunk = _chunk(policy, observation, 4, padded)
+    assert torch.equal(chunk[0, :2], foreign) and torch.equal(chunk[0, 2:4], foreign[-1].expand(2, -1))
+    # Nothing queued at all (None): the arm holds still at the observed state.
+    chunk = _chunk(policy, observation, 2, None)
+    state = policy._planner.tau_0[:, 0]
+    assert torch.equal(chunk[:, :2], state.unsqueeze(1).expand(-1, 2, -1))
+
+
+def test_without_a_left_over_the_chunks_are_the_plans_select_action_makes(make_policy, tiny_dataset_stats):
+    observation = task_in_workspace(tiny_dataset_stats)
+    preprocessor, _ = make_cape_pre_post_processors(tiny_config(), dataset_stats=tiny_dataset_stats)
+    stepped, chunked = make_policy(planner="cape"), make_policy(planner="cape")
+    plans = []
+    torch.manual_seed(5)
+    with torch.inference_mode():
+        for step in range(stepped.config.m + 1):  # the first plan, m waypoints, then the refinement
+            stepped.select_action(preprocessor(dict(observation)))
+            if step in (0, stepped.config.m):
+                plans.append(stepped._planner.tau_0[:, 1:].clone())
+    torch.manual_seed(5)
+    chunks = [_chunk(chunked, observation), _chunk(chunked, observation)]
+    assert torch.equal(chunks[0], plans[0]) and torch.equal(chunks[1], plans[1])
+
+
+def test_chunks_apply_best_of_k_and_the_prior_check_as_select_action_does(make_policy, tiny_dataset_stats):
+    policy = make_policy(planner="cape", plan_candidates=3, prior_check=True, collision_geometry="hand")
+    batch_sizes = []
+    policy.model.unet.register_forward_hook(lambda module, inputs, output: batch_sizes.append(inputs[0].shape[0]))
+    observation = task_in_workspace(tiny_dataset_stats)
+    first = _chunk(policy, observation)
+    T = policy.config.num_diffusion_steps
+    assert batch_sizes[:T] == [3] * T  # K plans from noise in one batched call
+    assert len(policy.first_plan_rungs) == len(policy.first_plan_wall_times) == 1
+    _chunk(policy, observation, 2, first[0, 1:11].clone())
+    assert len(policy.refinement_rungs) == len(policy.refinement_wall_times) == 1
+    assert 0 <= policy.refinement_rungs[0] <= len(policy._planner.ladder.levels)
+
+
+def test_an_mpd_refine_replan_with_a_committed_prefix_runs_T_passes(make_policy, tiny_dataset_stats):
+    policy = make_policy(planner="mpd_refine")
+    counter = NetworkPassCounter(policy)
+    observation = task_in_workspace(tiny_dataset_stats)
+    first = _chunk(policy, observation)
+    _chunk(policy, observation, 3, first[0, 1:11].clone())
+    assert counter.take() == 2 * policy.config.num_diffusion_steps
+
+
+@pytest.mark.parametrize(("delay", "left_over", "message"), [
+    (-1, None, "inference_delay: expected an integer 0 <= d < 15"),
+    (15, None, "inference_delay: expected an integer 0 <= d < 15"),
+    (True, None, "inference_delay: expected an integer"),
+    (1.5, None, "inference_delay: expected an integer"),
+    (1, torch.zeros(10, 7), r"prev_chunk_left_over: expected shape \(T, 9\)"),
+    (1, torch.zeros(2, 10, 9), r"prev_chunk_left_over: expected shape \(T, 9\) or \(1, T, 9\)"),
+    (1, torch.full((10, 9), float("nan")), "prev_chunk_left_over: expected finite waypoints, got NaN or inf"),
+    (1, torch.zeros(10, 9, dtype=torch.long), "prev_chunk_left_over: expected floating-point waypoints"),
+    (1, np.zeros((10, 9)), "prev_chunk_left_over: expected a tensor"),
+])
+def test_bad_rtc_arguments_name_the_argument(make_policy, tiny_dataset_stats, delay, left_over, message):
+    policy = make_policy()
+    with pytest.raises(ValueError, match=message):
+        _chunk(policy, task_in_workspace(tiny_dataset_stats), delay, left_over)
+    assert policy.planned_trajectory() is None
+
+
+# --- LeRobot's RTC queue and latency tracker driving the MuJoCo env ------------------------------------
+
+WORKSPACE_STATS = {ACTION: {"min": np.r_[0.25, -0.45, 0.0, -np.ones(6)].astype(np.float32),
+                            "max": np.r_[0.75, 0.45, 0.35, np.ones(6)].astype(np.float32)}}
+
+
+# Beyond the paper's inference (evaluation.methods.EXTENDED_INFERENCE): best of K, the check and its
+# escalation, the hand's spheres and the arm's links, all of which must keep the committed prefix.
+EXTENDED = {"collision_geometry": "hand_wrist", "plan_candidates": 4, "prior_check": True, "arm_links": True}
+
+
+@pytest.fixture(scope="module", params=[{}, EXTENDED], ids=["paper", "extended"])
+def cape_checkpoint(tmp_path_factory, request):
+    """A tiny, randomly initialised `cape` checkpoint with workspace-sized action statistics."""
+    directory = tmp_path_factory.mktemp("rtc_cape")
+    config = tiny_config(**request.param)
+    torch.manual_seed(0)
+    CapePolicy(config, dataset_stats=WORKSPACE_STATS).save_pretrained(directory)
+    for pipeline in make_cape_pre_post_processors(config, dataset_stats=WORKSPACE_STATS):
+        pipeline.save_pretrained(directory)
+    return directory
+
+
+EPISODE_SEED = 34  # an Env3 episode this random network does not end within a few steps, at either delay
+
+
+def _policy_batch(observation: dict) -> dict:
+    """A single env's observation as the batch of one that LeRobot's preprocessor expects."""
+    from lerobot.envs.utils import preprocess_observation
+
+    return preprocess_observation({key: value[None] for key, value in observation.items()})
+
+
+def _rtc_episode(policy, preprocessor, postprocessor, env, seed: int, latency_s: float) -> dict:
+    """rtc.py's inference loop and robot loop, in simulated time: each call is charged `latency_s` (fixed,
+    so that the delay is the same on any machine), during which the arm executes the queue."""
+    policy.reset()
+    torch.manual_seed(0)
+    observation, _ = env.reset(seed=seed)
+    rtc = RTCConfig(execution_horizon=10)
+    queue, tracker, threshold = ActionQueue(rtc), LatencyTracker(), 30  # rtc.py's defaults
+    run = {"executed": [], "holds": 0, "chunks": [], "conditioned": []}
+    last_target = observation["agent_pos"].copy()
+    done = False
+
+    def tick():
+        nonlocal observation, done, last_target
+        action = queue.get()
+        if action is None:
+            run["holds"] += 1  # nothing queued: the arm holds its last target
+        else:
+            run["executed"].append(action)
+            last_target = action.numpy()
+        observation, _, terminated, truncated, _ = env.step(last_target)
+        done = terminated or truncated
+
+    while not done:
+        if queue.qsize() > threshold:
+            tick()
+            continue
+        index_before = queue.get_action_index()
+        left_over = queue.get_left_over()
+        if left_over is not None:
+            left_over = _normalize_prev_actions_length(left_over, target_steps=rtc.execution_horizon)
+        delay = math.ceil(tracker.max() / CONTROL_PERIOD) if tracker.max() else 0
+        actions = policy.predict_action_chunk(preprocessor(_policy_batch(observation)), inference_delay=delay,
+                                              prev_chunk_left_over=left_over)
+        original = actions.squeeze(0).clone()
+        processed = postprocessor(actions).squeeze(0)
+        if left_over is not None:
+            run["conditioned"].append(torch.equal(original[:delay], left_over[:delay]))
+        new_delay = math.ceil(latency_s / CONTROL_PERIOD)
+        for _ in range(new_delay):  # the arm keeps executing the queue while the policy thinks
+            if not done:
+                tick()
+        tracker.add(latency_s)
+        queue.merge(original, processed, new_delay, index_before)
+        run["chunks"].append(processed)
+    run["steps"], run["outcome"] = env._episode["steps"], env._episode["outcome"]
+    return run
+
+
+@pytest.mark.parametrize("latency_s", [0.05, 0.25])
+def test_lerobots_rtc_queue_and_latency_tracker_drive_an_episode_with_no_jump(cape_checkpoint, latency_s):
+    policy = CapePolicy.from_pretrained(cape_checkpoint).eval()
+    preprocessor, postprocessor = make_pre_post_processors(policy.config, pretrained_path=str(cape_checkpoint))
+    env = PandaClutterEnv("medium", "full", max_episode_steps=30, point_cloud_size=512)
+    run = _rtc_episode(policy, preprocessor, postprocessor, env, EPISODE_SEED, latency_s)
+    env.close()
+    executed, chunks = run["executed"], run["chunks"]
+    assert run["outcome"] in ("success", "collision", "not_completed")
+    assert len(executed) + run["holds"] == run["steps"]
+    assert len(chunks) > 1 and run["conditioned"] and all(run["conditioned"])
+    # Only the first call, with no latency measured yet, finds nothing queued: a counted hold, then every
+    # executed target follows the one before it inside some chunk.
+    assert run["holds"] == math.ceil(latency_s / CONTROL_PERIOD)
+    for before, after in zip(executed, executed[1:], strict=False):
+        assert any(
+            torch.equal(chunk[i], before) and torch.equal(chunk[i + 1], after)
+            for chunk in chunks for i in range(len(chunk) - 1)
+        ), "an executed target does not follow the previous one in any chunk"
