@@ -9,6 +9,7 @@ import gymnasium as gym
 
 from lerobot_cape.envs.scenes import (
     EVAL_SEED_BASE,
+    MOVING_SCENE_NAMES,
     N_EPISODES,
     REGIMES,
     SCENE_NAMES,
@@ -25,7 +26,7 @@ def gym_id(scene: str, regime: str) -> str:
 
 
 def _register() -> None:
-    for scene in SCENE_NAMES:
+    for scene in SCENE_NAMES + MOVING_SCENE_NAMES:
         for regime in REGIMES:
             if gym_id(scene, regime) not in gym.registry:
                 # No max_episode_steps here: the env truncates itself (its `max_episode_steps`

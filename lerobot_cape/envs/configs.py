@@ -26,7 +26,6 @@ from lerobot_cape.constants import (
     POSE_DIM,
 )
 from lerobot_cape.envs import gym_id, parse_task
-from lerobot_cape.envs.metrics import RecordEpisodeMetrics
 from lerobot_cape.envs.scenes import layout_split
 
 
@@ -35,8 +34,11 @@ from lerobot_cape.envs.scenes import layout_split
 class PandaClutterEnvConfig(EnvConfig):
     """Franka Panda clutter benchmark (paper, Table I).
 
-    task: `<scene>_<regime>`, scene in concept / easy / medium / hard (Env1-4), regime in full
-        (every obstacle surface) / wrist (what the wrist depth camera has seen). Users change this.
+    task: `<scene>_<regime>`, scene in concept / easy / medium / hard (Env1-4) / wall, or crossing / late
+        (Env3 with moving obstacles), regime in full (every obstacle surface) / wrist (what the wrist depth
+        camera has seen). Users change this.
+    voxel_max_age: wrist regime: seconds a voxel no camera frame sees again stays in the cloud; unset: no
+        limit in the static scenes, 1 s in the moving ones (`moving_obstacles.MOVING_VOXEL_MAX_AGE`).
     max_episode_steps: horizon in 0.1 s control steps (gym `max_episode_steps`).
     point_cloud_size: P, rows of the point cloud (zero padding with mask 0 below P points).
     metrics_path: if set, every finished episode appends one JSON line (outcome, collision, ...)
@@ -70,6 +72,7 @@ class PandaClutterEnvConfig(EnvConfig):
     wrist_segmentation: str = "robot_model"
     front_camera_height: int = 240
     front_camera_width: int = 320
+    voxel_max_age: float | None = None
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(
         default_factory=lambda: {
@@ -136,6 +139,7 @@ class PandaClutterEnvConfig(EnvConfig):
             "front_camera": self.front_camera,
             "wrist_segmentation": self.wrist_segmentation,
             "front_camera_size": (self.front_camera_height, self.front_camera_width),
+            "voxel_max_age": self.voxel_max_age,
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
@@ -150,6 +154,9 @@ class PandaClutterEnvConfig(EnvConfig):
           start unseeded extra episodes after a sub-env finishes, costing simulation and adding
           records.
         """
+        # Imported here: the metrics wrapper imports the MuJoCo env, which registering this config must not.
+        from lerobot_cape.envs.metrics import RecordEpisodeMetrics
+
         if self.gym_id not in gym.registry:
             importlib.import_module(self.package_name)
         spec = copy.deepcopy(gym.spec(self.gym_id))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from lerobot_cape.envs.moving_obstacles import moving_obstacles_xml
 from lerobot_cape.envs.scenes import BOX, Layout, Obstacle
 from lerobot_cape.robot.panda_model import OBSTACLE_GROUP, OBSTACLE_PREFIX, panda_scene_xml
 
@@ -62,6 +63,8 @@ def target_xml(grasp_point) -> str:
 
 def layout_xml(layout: Layout, visual_meshes: bool = False) -> str:
     parts = [scene_camera_xml(), *(obstacle_xml(i, o) for i, o in enumerate(layout.obstacles))]
+    if layout.moving:
+        parts.append(moving_obstacles_xml(layout))
     parts.append(target_xml(layout.target_position))
     return panda_scene_xml(extra_worldbody="\n".join(parts), visual_meshes=visual_meshes)
 

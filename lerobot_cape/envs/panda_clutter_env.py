@@ -41,6 +41,8 @@ wraps this env for them, and the `panda_clutter` env config applies it.
 
 from __future__ import annotations
 
+import dataclasses
+
 import gymnasium as gym
 import mujoco
 import numpy as np
@@ -60,10 +62,18 @@ from lerobot_cape.envs.cameras import WRIST_CAMERA, SceneCamera, SceneDepthCamer
 from lerobot_cape.envs.contacts import ContactMonitor
 from lerobot_cape.envs.layouts import get_layout
 from lerobot_cape.envs.mjcf import SCENE_CAMERA, TARGET_NAME, build_model
+from lerobot_cape.envs.moving_obstacles import MOVING_VOXEL_MAX_AGE, MovingObstacleDriver, MovingSurfaceCloud
 from lerobot_cape.envs.point_cloud import VoxelCloud, fixed_size_cloud, sample_obstacle_surfaces
-from lerobot_cape.envs.scenes import N_EPISODES, REGIMES, SCENES, Layout, benchmark_episode
-from lerobot_cape.perception import DepthPointCloud, KeepOutBox, RobotBodyFilter, TablePlane
-from lerobot_cape.robot.ik import TcpTargetTracker, TrackedStep
+from lerobot_cape.envs.scenes import (
+    MOVING_SCENE_NAMES,
+    N_EPISODES,
+    REGIMES,
+    SCENES,
+    Layout,
+    benchmark_episode,
+)
+from lerobot_cape.perception import DepthPointCloud, KeepOutBox, RobotBodyFilter, TablePlane, TimedVoxelCloud
+from lerobot_cape.robot.ik import IKResult, TcpTargetTracker, TrackedStep
 from lerobot_cape.robot.panda_model import (
     JOINT_LOWER,
     JOINT_UPPER,
@@ -116,7 +126,8 @@ class PandaClutterEnv(gym.Env):
     """Reach the target object through clutter without touching any obstacle.
 
     Args:
-        scene: "concept" (Env1), "easy" (Env2), "medium" (Env3) or "hard" (Env4).
+        scene: "concept" (Env1), "easy" (Env2), "medium" (Env3), "hard" (Env4), "wall", or a moving scene,
+            "crossing" or "late" (Env3 plus moving obstacles, moving_obstacles.py).
         regime: "full" (points on every obstacle surface) or "wrist" (what the wrist depth camera
             has seen so far in the episode).
         max_episode_steps: horizon in control steps (0.1 s each).
@@ -131,6 +142,9 @@ class PandaClutterEnv(gym.Env):
             a real camera; "render" draws the obstacles alone (perfect segmentation, the earlier behaviour).
         front_camera: the wrist regime also adds the fixed front camera's depth (`front_camera_size`, the
             scene camera's view) every step, like the paper's real front + wrist setup; "robot_model" only.
+        voxel_max_age: wrist regime: the accumulated cloud drops voxels no frame has seen for this long (s,
+            `lerobot_cape.perception.TimedVoxelCloud`); None: MOVING_VOXEL_MAX_AGE in the moving scenes
+            (crossing, late), no limit in the static ones.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1 / CONTROL_PERIOD))}
@@ -153,6 +167,7 @@ class PandaClutterEnv(gym.Env):
         wrist_segmentation: str = "robot_model",
         front_camera: bool = False,
         front_camera_size: tuple[int, int] = (240, 320),
+        voxel_max_age: float | None = None,
     ):
         if scene not in SCENES:
             raise ValueError(f"scene: expected one of {list(SCENES)}, got {scene!r}")
@@ -184,6 +199,13 @@ class PandaClutterEnv(gym.Env):
         self.wrist_camera_size = tuple(int(v) for v in wrist_camera_size)
         self.wrist_max_depth = float(wrist_max_depth)
         self.voxel_size = float(voxel_size)
+        # Wrist regime: seconds a voxel no frame sees again is kept (TimedVoxelCloud); None: for ever in
+        # the static scenes, MOVING_VOXEL_MAX_AGE in the moving ones.
+        if voxel_max_age is None and scene in MOVING_SCENE_NAMES:
+            voxel_max_age = MOVING_VOXEL_MAX_AGE
+        if voxel_max_age is not None:
+            require_positive_number("voxel_max_age", voxel_max_age)
+        self.voxel_max_age = None if voxel_max_age is None else float(voxel_max_age)
         if wrist_segmentation not in ("robot_model", "render"):
             raise ValueError(f"wrist_segmentation: expected 'robot_model' or 'render', got {wrist_segmentation!r}")
         if front_camera and (regime != "wrist" or wrist_segmentation != "robot_model"):
@@ -219,6 +241,7 @@ class PandaClutterEnv(gym.Env):
         self._depth_cameras: dict[str, SceneDepthCamera] = {}
         self._scene_camera: SceneCamera | None = None
         self._episode: dict | None = None
+        self._takeover: tuple[int, np.ndarray | None] | None = None  # set by take_over_at, for one step
 
     # --- simulation -------------------------------------------------------------------------
 
@@ -235,6 +258,7 @@ class PandaClutterEnv(gym.Env):
         self._tcp_site = self.model.site("tcp").id
         self._contacts = ContactMonitor(self.model)
         self._substeps = int(round(CONTROL_PERIOD / self.model.opt.timestep))
+        self._movers = MovingObstacleDriver(self.model, layout) if layout.moving else None
 
     def _tcp_pose(self) -> np.ndarray:
         return pose_from_position_matrix(
@@ -248,6 +272,8 @@ class PandaClutterEnv(gym.Env):
         deepest, hand, torque_hit, velocity_hit = np.inf, False, False, False
         for control in tracked.controls:
             self.data.ctrl[:] = control
+            if self._movers is not None:
+                self._movers.apply(self.data)  # where the moving obstacles are at this step's time
             mujoco.mj_step(self.model, self.data)
             torque_hit |= bool(np.any(np.abs(self.data.actuator_force) >= TORQUE_LIMIT - 1e-9))
             # MuJoCo has no joint velocity limit: the joint speed is held at Franka's, as the real
@@ -259,6 +285,8 @@ class PandaClutterEnv(gym.Env):
             # mj_step's contacts belong to the state it started from; the final state is checked below.
             distance, hand_hit = self._contacts.robot_obstacle_contact(self.data)
             deepest, hand = min(deepest, distance), hand or hand_hit
+        if self._movers is not None:
+            self._movers.apply(self.data)
         mujoco.mj_forward(self.model, self.data)
         distance, hand_hit = self._contacts.robot_obstacle_contact(self.data)
         return min(deepest, distance), hand or hand_hit, torque_hit, velocity_hit
@@ -268,6 +296,8 @@ class PandaClutterEnv(gym.Env):
     def _wrist_cloud(self) -> VoxelCloud | DepthPointCloud:
         """An empty cloud for the wrist regime's episode, fed by `_wrist_view`."""
         if self.wrist_segmentation == "render":
+            if self.voxel_max_age is not None:
+                return TimedVoxelCloud(self.voxel_size, self.voxel_max_age)
             return VoxelCloud(self.voxel_size)
         if self._depth_cameras:
             self._depth_cloud.reset()
@@ -295,6 +325,7 @@ class PandaClutterEnv(gym.Env):
                 ),
             ),
             robot=RobotBodyFilter(self.model, joints, margin=DEPTH_SEGMENTATION_MARGIN),
+            max_age=self.voxel_max_age,
         )
         return self._depth_cloud
 
@@ -304,14 +335,16 @@ class PandaClutterEnv(gym.Env):
                 self._wrist_camera = WristDepthCamera(
                     self.model, *self.wrist_camera_size, max_depth=self.wrist_max_depth
                 )
-            self._seen.add(self._wrist_camera.world_points(self.data))
+            self._seen.add(self._wrist_camera.world_points(self.data), time=self.data.time)
             return
         joints = self.data.qpos[self._qpos_indices]
         for name, camera in self._depth_cameras.items():
-            self._seen.add_frame(name, camera.render(self.data), joints, camera.pose(self.data))
+            self._seen.add_frame(name, camera.render(self.data), joints, camera.pose(self.data), time=self.data.time)
 
     def _observation(self) -> dict[str, np.ndarray]:
         points = self._full_cloud if self.regime == "full" else self._seen.points
+        if self.regime == "full" and self._moving_cloud is not None:
+            points = self._moving_cloud.points(self.data.time)
         cloud, mask = fixed_size_cloud(points, self.point_cloud_size, self.np_random)
         return {
             ENV_STATE: self._tcp_pose().astype(np.float32),
@@ -353,12 +386,21 @@ class PandaClutterEnv(gym.Env):
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[self._qpos_indices] = initial.qpos
         self.data.ctrl[:] = initial.qpos
+        if self._movers is not None:
+            self._movers.apply(self.data)
         mujoco.mj_forward(self.model, self.data)
         self._tracker.reset(initial.qpos)
+        self._takeover = None
 
+        # With moving obstacles the full cloud is drawn over static and moving surfaces together.
+        self._moving_cloud = (
+            MovingSurfaceCloud(layout, self.point_cloud_size, self.np_random)
+            if self.regime == "full" and layout.moving
+            else None
+        )
         self._full_cloud = (
             sample_obstacle_surfaces(layout.obstacles, self.point_cloud_size, self.np_random)
-            if self.regime == "full"
+            if self.regime == "full" and not layout.moving
             else None
         )
         self._seen = self._wrist_cloud() if self.regime == "wrist" else VoxelCloud(self.voxel_size)
@@ -379,17 +421,21 @@ class PandaClutterEnv(gym.Env):
             raise gym.error.ResetNeeded("step: expected a reset() first, got step() before any reset()")
         target = self._check_action(action)
         episode = self._episode
-        q_current = self.data.qpos[self._qpos_indices].copy()
-        tracked = self._tracker.track(q_current, target, self.data.qvel[self._dof_indices])
-        ik = tracked.ik
-        unreachable = ik.position_error > IK_UNREACHABLE_POSITION or ik.rotation_error > IK_UNREACHABLE_ROTATION
+        takeover, self._takeover = self._takeover, None
+        if takeover is None:
+            q_current = self.data.qpos[self._qpos_indices].copy()
+            tracked = self._tracker.track(q_current, target, self.data.qvel[self._dof_indices])
+            ik = tracked.ik
+            unreachable = ik.position_error > IK_UNREACHABLE_POSITION or ik.rotation_error > IK_UNREACHABLE_ROTATION
 
-        contact_distance, hand, torque_hit, velocity_hit = self._physics(tracked)
-        limited = {
-            "torque": torque_hit,
-            "velocity": tracked.velocity_limited or velocity_hit,
-            "acceleration": tracked.acceleration_limited,
-        }
+            contact_distance, hand, torque_hit, velocity_hit = self._physics(tracked)
+            limited = {
+                "torque": torque_hit,
+                "velocity": tracked.velocity_limited or velocity_hit,
+                "acceleration": tracked.acceleration_limited,
+            }
+        else:
+            contact_distance, hand, unreachable, limited, held = self._period_with_takeover(target, *takeover)
 
         episode["steps"] += 1
         episode["collision"] = episode["collision"] or contact_distance < np.inf
@@ -411,7 +457,61 @@ class PandaClutterEnv(gym.Env):
         if truncated:
             episode["outcome"] = "not_completed"
         observation, info = self._observation(), self._info(unreachable, limited)
+        if takeover is not None:
+            info["held_s"] = held
         return observation, reward, terminated, truncated, info
+
+    def take_over_at(self, physics_step: int, before=None) -> None:
+        """Makes the next `step(action)` a control period in which `action` takes over part-way through.
+
+        `before` (a 9-D TCP target, like an action; None: the arm holds still, its servo targets kept where
+        they are, slowed within Franka's limits if it was moving) is tracked for the period's first
+        `physics_step` physics steps (2 ms each), `action` for the rest, aiming, as every target does, at
+        the period's end from where the arm is when it takes over. `physics_step` = the period's physics
+        steps (50): `action` does not act in this period. That step's info adds "held_s", the seconds
+        of it the arm held. For an executor that charges planning time (`evaluation.realtime`); without
+        this call, `step` is unchanged.
+        """
+        if self._episode is None:
+            raise gym.error.ResetNeeded("take_over_at: expected a reset() first, got take_over_at() before any reset()")
+        substeps = self._substeps
+        if isinstance(physics_step, bool) or not isinstance(physics_step, int | np.integer) or not (
+            0 <= physics_step <= substeps
+        ):
+            raise ValueError(f"physics_step: expected an int in [0, {substeps}], got {physics_step!r}")
+        self._takeover = (int(physics_step), None if before is None else self._check_action(before))
+
+    def _period_with_takeover(self, target: np.ndarray, at: int, before: np.ndarray | None):
+        """One control period: `before` (None: hold) for its first `at` physics steps, `target` for the rest.
+        (deepest contact distance, hand contact, IK unreachable, limited flags, seconds held)."""
+        deepest, hand, unreachable, held = np.inf, False, False, 0.0
+        limited = dict.fromkeys(LIMITS, False)
+        limiter = self._tracker.limiter
+        for start, end, goal in ((0, at, before), (at, self._substeps, target)):
+            if end == start:
+                continue
+            # The target is reached at the period's end, over the physics steps left of it.
+            remaining = self._substeps - start
+            q_current = self.data.qpos[self._qpos_indices].copy()
+            velocity = self.data.qvel[self._dof_indices]
+            if goal is None:
+                controls, velocity_limited, acceleration_limited = limiter.advance(limiter.control, velocity, remaining)
+                tracked = TrackedStep(IKResult(limiter.control.copy(), 0.0, 0.0, True), controls,
+                                      velocity_limited, acceleration_limited)
+                held += (end - start) * float(self.model.opt.timestep)
+            else:
+                tracked = self._tracker.track(q_current, goal, velocity, remaining)
+                ik = tracked.ik
+                unreachable |= ik.position_error > IK_UNREACHABLE_POSITION or ik.rotation_error > IK_UNREACHABLE_ROTATION
+            # Only the segment's share of the ramp runs: the next segment ramps on from where it stopped.
+            tracked = dataclasses.replace(tracked, controls=tracked.controls[: end - start])
+            limiter.control = tracked.controls[-1].copy()
+            distance, hand_hit, torque_hit, velocity_hit = self._physics(tracked)
+            deepest, hand = min(deepest, distance), hand or hand_hit
+            limited["torque"] |= torque_hit
+            limited["velocity"] |= tracked.velocity_limited or velocity_hit
+            limited["acceleration"] |= tracked.acceleration_limited
+        return deepest, hand, unreachable, limited, held
 
     def render(self):
         if self.render_mode != "rgb_array":

@@ -15,7 +15,9 @@ from lerobot_cape.envs.scenes import BOX, Obstacle
 # The wrist regime builds its cloud with the same code a real camera's frames go through.
 from lerobot_cape.perception.voxels import VoxelCloud, fixed_size_cloud
 
-__all__ = ["VoxelCloud", "exposed_area", "fixed_size_cloud", "sample_obstacle_surfaces"]
+__all__ = [
+    "VoxelCloud", "exposed_area", "fixed_size_cloud", "sample_obstacle_surfaces", "sample_surfaces_per_obstacle"
+]
 
 # Faces of a box in its local frame: (normal axis, sign). The bottom face (-z) rests on the table,
 # cannot be seen or touched, and is left out.
@@ -62,6 +64,15 @@ def sample_obstacle_surfaces(obstacles: tuple[Obstacle, ...], n_points: int, rng
     """(n_points, 3) world points uniform over the exposed surface of all obstacles (area-weighted)."""
     if not obstacles or n_points <= 0:
         return np.zeros((0, 3))
+    return np.concatenate(sample_surfaces_per_obstacle(obstacles, n_points, rng), axis=0)
+
+
+def sample_surfaces_per_obstacle(
+    obstacles: tuple[Obstacle, ...], n_points: int, rng: np.random.Generator
+) -> list[np.ndarray]:
+    """`sample_obstacle_surfaces`'s points, one (n_i, 3) array per obstacle (the same draws)."""
+    if not obstacles or n_points <= 0:
+        return [np.zeros((0, 3)) for _ in obstacles]
     areas = np.array([exposed_area(o) for o in obstacles])
     counts = rng.multinomial(n_points, areas / areas.sum())
     clouds = []
@@ -70,4 +81,4 @@ def sample_obstacle_surfaces(obstacles: tuple[Obstacle, ...], n_points: int, rng
         sampler = _sample_box_surface if obstacle.kind == BOX else _sample_cylinder_surface
         local = sampler(size, int(count), rng)
         clouds.append(local @ obstacle.rotation().T + np.asarray(obstacle.position))
-    return np.concatenate(clouds, axis=0)
+    return clouds

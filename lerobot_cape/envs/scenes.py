@@ -2,7 +2,8 @@
 
 Nothing here touches MuJoCo. A `Layout` (obstacles, target object, goal and the five initial robot
 poses) is plain data that prints, compares and round-trips through JSON; `layouts.py` loads the
-shipped layouts and generates them with the robot model, `panda_clutter_env.py` simulates them.
+shipped layouts, `layout_generation.py` generates them with the robot model, `panda_clutter_env.py`
+simulates them.
 
 Obstacle sizes (metres; boxes give half-extents, cylinders radius and half-height, as MuJoCo does):
 
@@ -14,7 +15,7 @@ Obstacle sizes (metres; boxes give half-extents, cylinders radius and half-heigh
     wall     0.04 along the path, 0.12 across 0.26             box (one wall across the straight path)
 
 Small obstacles stand anywhere over the task region; medium and large ones across the middle of a
-straight start-goal path (layouts.py).
+straight start-goal path (layout_generation.py).
 Env1 "concept": D3IL's Avoiding pyramid (below) between the starts and the goal; Env2 "easy": 25 small;
 Env3 "medium": 15 small + 2 medium; Env4 "hard": 25 small + 2 large (paper, Fig. 2). "wall", outside the
 paper's table: one wall standing squarely on the straight start-goal segment of every initial pose
@@ -54,6 +55,8 @@ def layout_split(split: str | None = None) -> str:
 
 
 SCENE_NAMES = ("concept", "easy", "medium", "hard", "wall")
+# Scenes with moving obstacles (moving_obstacles.py): Env3's static clutter plus kinematic obstacles.
+MOVING_SCENE_NAMES = ("crossing", "late")
 REGIMES = ("full", "wrist")
 
 BOX = "box"
@@ -105,6 +108,7 @@ PYRAMID_GOAL_DISTANCE = 0.18  # m, from the goal TCP back to row 3 along the axi
 PYRAMID_MIN_LENGTH = PYRAMID_START_DISTANCE + 2 * PYRAMID_ROW_SPACING + PYRAMID_GOAL_DISTANCE
 
 CLUTTER, PYRAMID, WALL = "clutter", "pyramid", "wall"
+CROSSING, LATE = "crossing", "late"  # Env3's clutter plus moving obstacles (moving_obstacles.py)
 
 
 @dataclass(frozen=True)
@@ -124,6 +128,9 @@ SCENES: dict[str, SceneSpec] = {
     "medium": SceneSpec("medium", 3, counts=((MEDIUM, 2), (SMALL, 15))),
     "hard": SceneSpec("hard", 4, counts=((LARGE, 2), (SMALL, 25))),
     "wall": SceneSpec("wall", 1, WALL),
+    # Env3's layouts (the same split and index) plus moving obstacles drawn from these seed groups.
+    "crossing": SceneSpec("crossing", 6, CROSSING, counts=((MEDIUM, 2), (SMALL, 15))),
+    "late": SceneSpec("late", 7, LATE, counts=((MEDIUM, 2), (SMALL, 15))),
 }
 
 
@@ -199,9 +206,15 @@ class Layout:
     goal_pose: tuple[float, ...]  # 9-D TCP pose that reaches (grasps) the target object
     goal_qpos: tuple[float, ...]  # a joint solution of goal_pose, used by the solvability check
     initial_poses: tuple[InitialPose, ...] = field(default_factory=tuple)
+    # Kinematic obstacles moved as a function of simulated time (moving_obstacles.MovingObstacle);
+    # empty for the static scenes, whose JSON leaves the key out.
+    moving: tuple = ()
 
     def to_json(self) -> dict:
-        return asdict(self)
+        data = asdict(self)
+        if not self.moving:
+            del data["moving"]
+        return data
 
     @classmethod
     def from_json(cls, data: dict) -> Layout:
@@ -219,6 +232,7 @@ class Layout:
             initial_poses=tuple(
                 InitialPose(tuple(p["qpos"]), tuple(p["tcp_pose"])) for p in data["initial_poses"]
             ),
+            moving=_moving_from_json(data.get("moving", ())),
         )
 
     def describe(self) -> str:
@@ -235,10 +249,20 @@ class Layout:
                 f"  {o.kind:8s} at {np.round(o.position, 3).tolist()} size {np.round(o.size, 3).tolist()} "
                 f"yaw {o.yaw:.2f}"
             )
+        lines.extend(f"  moving {m.describe()}" for m in self.moving)
         return "\n".join(lines)
 
     def dumps(self) -> str:
         return json.dumps(self.to_json())
+
+
+def _moving_from_json(items) -> tuple:
+    if not items:
+        return ()
+    # Imported here: moving_obstacles imports this module.
+    from lerobot_cape.envs.moving_obstacles import MovingObstacle
+
+    return tuple(MovingObstacle.from_json(item) for item in items)
 
 
 def benchmark_episode(seed: int) -> tuple[int, int]:
@@ -257,6 +281,6 @@ def parse_task(task: str) -> tuple[str, str]:
     """'medium_wrist' -> ('medium', 'wrist')."""
     scene, _, regime = str(task).partition("_")
     if scene not in SCENES or regime not in REGIMES:
-        valid = [f"{s}_{r}" for r in REGIMES for s in SCENE_NAMES]
+        valid = [f"{s}_{r}" for r in REGIMES for s in SCENE_NAMES + MOVING_SCENE_NAMES]
         raise ValueError(f"task: expected one of {valid}, got {task!r}")
     return scene, regime

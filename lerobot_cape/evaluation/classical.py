@@ -40,7 +40,9 @@ from lerobot_cape.robot.panda_model import HOME_QPOS, load_panda_scene, robot_ge
 from lerobot_cape.robot.planning import JointSpacePlanner, path_is_valid
 
 TRUE_GEOMETRY, OBSERVED_CLOUD = "ompl_true_geometry", "ompl_observed_cloud"
-CLASSICAL_PLANNERS = (TRUE_GEOMETRY, OBSERVED_CLOUD)
+# The moving scenes' oracle (envs/moving_oracle.py): true geometry and every obstacle's motion.
+ORACLE = "ompl_oracle"
+CLASSICAL_PLANNERS = (TRUE_GEOMETRY, OBSERVED_CLOUD, ORACLE)
 WAYPOINT_SPACING = 0.025  # m of TCP travel between emitted targets, the demonstrations' spacing
 # A point-sized probe: mj_geomDistance measures geom-to-geom, so a point's distance to a robot geom is
 # its distance to a sphere this small placed at the point.
@@ -52,10 +54,9 @@ class ClassicalPlannerConfig:
     """Settings of the classical planners (`planner` picks one of CLASSICAL_PLANNERS).
 
     m: also re-plan every m emitted waypoints (observed cloud only); None (default): only when newly seen
-        points invalidate the rest of the path, as a sense-plan-act planner does. On validation layouts
-        (10 episodes each) m = 2 gave the same outcome in all 20 episodes of Env1 and Env3 wrist, at 7.3x
-        and 4.8x the wall time: a fresh RRTConnect path every 2 waypoints wanders (Env1's successes took
-        59-118 steps and 27-69 s instead of 43-66 steps and 2-6 s).
+        points invalidate the rest of the path, as a sense-plan-act planner does (re-planning every m
+        waypoints gained no episode on validation and a fresh RRTConnect path wanders; the runs:
+        docs/configuration.md).
     plan_time_limit_s: wall-clock limit of one plan (observed cloud only; the true-geometry plan is
         bounded by `max_validity_checks` alone, so it is reproducible on any machine).
     max_validity_checks: OMPL's budget per plan, counted in validity checks.
@@ -228,6 +229,30 @@ class OmplTrueGeometryPolicy(_WaypointPolicy):
         return self._emit(goal[0].double().numpy())
 
 
+class OmplOraclePolicy(OmplTrueGeometryPolicy):
+    """"OMPL oracle": knows the layout and every obstacle's motion; plans once per episode, in space and time
+    (`envs.moving_oracle.plan_space_time`: an RRTConnect path among the static obstacles, then when to move
+    along it and when to wait so that no moving obstacle comes within its margin), with the seed the
+    layout generator checked it with. Without a schedule it commands the goal, as OMPL (true geometry)
+    does without a path. On a static scene it is OMPL (true geometry) with a fixed seed."""
+
+    def select_action(self, batch: dict) -> torch.Tensor:
+        from lerobot_cape.envs.moving_oracle import oracle_seed, plan_space_time
+
+        _, goal, _, _ = validate_observation(batch, POSE_DIM)
+        if self._scene is None:
+            raise RuntimeError("select_action: the OMPL oracle needs set_scene(layout, initial_pose) after reset")
+        if self._plans == 0:
+            layout, pose = self._scene
+            started = time.perf_counter()
+            plan = plan_space_time(layout, layout.initial_poses[pose].qpos, oracle_seed(layout, pose),
+                                   max_validity_checks=self.config.max_validity_checks,
+                                   spacing=self.config.waypoint_spacing)
+            self._waypoints = None if plan is None else plan.targets
+            self._record_plan_time(time.perf_counter() - started)
+        return self._emit(goal[0].double().numpy())
+
+
 class OmplObservedCloudPolicy(_WaypointPolicy):
     """RRTConnect whose validity check sees only the received point clouds; re-plans whenever the rest of
     the current path comes closer than `clearance` to a newly seen point (and every m waypoints if m is set)."""
@@ -319,7 +344,8 @@ def load_classical_policy(overrides: dict, ignored: set[str] = frozenset()):
         raise ValueError(
             f"overrides: expected fields of ClassicalPlannerConfig {sorted(fields)}, got {sorted(unknown)}")
     config = ClassicalPlannerConfig(**{k: v for k, v in overrides.items() if k in fields})
-    policy_class = OmplTrueGeometryPolicy if config.planner == TRUE_GEOMETRY else OmplObservedCloudPolicy
+    policy_class = {TRUE_GEOMETRY: OmplTrueGeometryPolicy, ORACLE: OmplOraclePolicy}.get(
+        config.planner, OmplObservedCloudPolicy)
     policy = policy_class(config)
     preprocessor, postprocessor = make_policy_processor_pipelines(input_steps=[], output_steps=[])
     return policy, preprocessor, postprocessor

@@ -14,6 +14,7 @@ from lerobot_cape.perception.depth_cloud import (
     mujoco_depth_camera,
 )
 from lerobot_cape.perception.filters import KeepOutBox, RobotBodyFilter, TablePlane, robot_collision_geoms
+from lerobot_cape.perception.time_window import TimedVoxelCloud
 from lerobot_cape.perception.voxels import VoxelCloud, fixed_size_cloud, voxel_downsample
 
 __all__ = [
@@ -23,6 +24,7 @@ __all__ = [
     "PinholeIntrinsics",
     "RobotBodyFilter",
     "TablePlane",
+    "TimedVoxelCloud",
     "VoxelCloud",
     "check_rigid_transform",
     "fixed_size_cloud",

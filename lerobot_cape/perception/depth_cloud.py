@@ -22,6 +22,7 @@ from lerobot_cape.perception.camera import (
     depth_scale,
 )
 from lerobot_cape.perception.filters import KeepOutBox, RobotBodyFilter, TablePlane
+from lerobot_cape.perception.time_window import TimedVoxelCloud
 from lerobot_cape.perception.voxels import VoxelCloud, _HashTable, fixed_size_cloud, voxel_downsample
 
 # MuJoCo cameras look along -z with y up; OpenCV (and RealSense) cameras along +z with y down.
@@ -120,6 +121,8 @@ class DepthPointCloud:
             (`auto_pixel_stride`): 2 for the benchmark's 640 x 480 front camera (fx 515 px, 2.5 m), which
             then keeps 365 of its 476 voxels, every other one within 12.9 mm, for 2.24 instead of 2.69 ms
             a frame (idle); 1 for the env's cameras and for a RealSense D435 at 640 x 480 (fx ~385 px) to 2 m.
+        max_age: None (default): the accumulated cloud keeps every voxel; seconds: it drops voxels no frame
+            has seen for that long (`TimedVoxelCloud`, for obstacles that move; `add_frame` then needs `time`).
     """
 
     def __init__(
@@ -131,6 +134,7 @@ class DepthPointCloud:
         robot: RobotBodyFilter | None = None,
         accumulate: bool = True,
         pixel_stride: int | str = 1,
+        max_age: float | None = None,
     ):
         if not cameras:
             raise ValueError("cameras: expected at least one DepthCamera, got none")
@@ -155,11 +159,15 @@ class DepthPointCloud:
             accumulate,
         )
         self._table = _HashTable()
+        self.max_age = max_age
         self.reset()
 
     def reset(self) -> None:
         """Forget every point seen (a new episode)."""
-        self.seen = VoxelCloud(self.voxel_size)
+        # With max_age, voxels not seen again for max_age seconds are dropped (time_window.py).
+        self.seen = (
+            VoxelCloud(self.voxel_size) if self.max_age is None else TimedVoxelCloud(self.voxel_size, self.max_age)
+        )
         self._latest: dict[str, np.ndarray] = {}
 
     def camera_pose(self, name: str, world_from_camera=None) -> np.ndarray:
@@ -211,11 +219,13 @@ class DepthPointCloud:
             keep[keep] = self.robot.outside(points[keep])
         return points[keep], keys[keep]
 
-    def add_frame(self, name: str, depth, joint_positions=None, world_from_camera=None) -> np.ndarray:
-        """Adds one camera's frame to the cloud; returns that frame's obstacle points."""
+    def add_frame(self, name: str, depth, joint_positions=None, world_from_camera=None,
+                  time: float | None = None) -> np.ndarray:
+        """Adds one camera's frame to the cloud; returns that frame's obstacle points. `time` (s): when the
+        frame was taken, needed with `max_age`."""
         points, keys = self._frame_points_and_keys(name, depth, joint_positions, world_from_camera)
         if self.accumulate:
-            self.seen.add(points, keys)
+            self.seen.add(points, keys, time=time)
         else:
             self._latest[name] = points
         return points

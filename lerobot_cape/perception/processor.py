@@ -86,6 +86,9 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
     seed: of the random subsampling above P points, re-applied at every `reset()`.
     drop_images: remove the depth frames from the observation once used (the policy does not read them).
     pixel_stride: s (default 1) or "auto": back-project every s-th pixel of every s-th row (`DepthPointCloud`).
+    voxel_max_age_s: None (default) keeps every voxel seen since `reset()`; seconds: voxels no frame has seen
+        for that long are dropped (`TimedVoxelCloud`, for obstacles that move). A frame's time is the
+        observation's `time_key` (s) when given, else the number of frames before it x `frame_period_s`.
     """
 
     cameras: list[dict[str, Any]] = field(default_factory=list)
@@ -104,6 +107,9 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
     seed: int = 0
     drop_images: bool = True
     pixel_stride: int | str = 1
+    voxel_max_age_s: float | None = None
+    time_key: str | None = None
+    frame_period_s: float = 1.0 / 30.0
 
     def __post_init__(self):
         cameras = [camera_from_dict(entry) if isinstance(entry, dict) else entry for entry in self.cameras]
@@ -130,6 +136,7 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
             robot,
             self.accumulate,
             self.pixel_stride,
+            self.voxel_max_age_s,
         )
         self._template = self._make()
         self.reset()
@@ -137,6 +144,7 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
     def reset(self) -> None:
         self._clouds: list[DepthPointCloud] = []
         self._rng = np.random.default_rng(self.seed)
+        self._frames = 0
 
     def _cloud_for(self, index: int) -> DepthPointCloud:
         while len(self._clouds) <= index:
@@ -168,6 +176,10 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
             return list(value)
 
         joints = per_sample(OBS_JOINT_POSITIONS)
+        times = per_sample(self.time_key) if self.time_key else [None] * batch_size
+        times = [self._frames * self.frame_period_s if t is None else float(np.asarray(t).reshape(-1)[0])
+                 for t in times]
+        self._frames += 1
         boxes = per_sample(self.keep_out_key) if self.keep_out_key else [None] * batch_size
         clouds, masks = [], []
         for index in range(batch_size):
@@ -188,7 +200,7 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
                     pose = observation.get(camera_pose_key(name))
                     if pose is not None:
                         pose = _as_numpy(pose).reshape(batch_size, 4, 4)[index]
-                    state.add_frame(name, frame, joints[index], pose)
+                    state.add_frame(name, frame, joints[index], pose, time=times[index])
             finally:
                 state.keep_out = saved
             cloud, mask = state.cloud(self.point_cloud_size, self._rng)
@@ -222,6 +234,9 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
                 "seed",
                 "drop_images",
                 "pixel_stride",
+                "voxel_max_age_s",
+                "time_key",
+                "frame_period_s",
             )
         }
 

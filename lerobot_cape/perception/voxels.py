@@ -66,9 +66,10 @@ class VoxelCloud:
         self._keys = np.zeros(0, dtype=np.int64)  # sorted
         self._table = _HashTable()
 
-    def add(self, points: np.ndarray, keys: np.ndarray | None = None) -> None:
+    def add(self, points: np.ndarray, keys: np.ndarray | None = None, time: float | None = None) -> None:
         """Adds the points whose voxel is new. `keys`: their `voxel_keys` at this voxel size when the points
-        are already one per voxel (a `DepthPointCloud` frame), which skips hashing them again."""
+        are already one per voxel (a `DepthPointCloud` frame), which skips hashing them again. `time` is
+        unused (every voxel is kept for ever): it lets callers treat this and `TimedVoxelCloud` alike."""
         points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
         if len(points) == 0:
             return

@@ -27,6 +27,14 @@ import mink
 import mujoco
 import numpy as np
 
+from lerobot_cape.robot.arm_model import (
+    DAMPING,
+    ORIENTATION_COST,
+    POSITION_COST,
+    POSITION_TOLERANCE,
+    POSTURE_COST,
+    ROTATION_TOLERANCE,
+)
 from lerobot_cape.robot.panda_model import (
     ACCELERATION_LIMIT,
     HOME_QPOS,
@@ -39,13 +47,9 @@ from lerobot_cape.robot.panda_model import (
 )
 from lerobot_cape.rotations import matrix_to_rot6d, rot6d_to_matrix, rotation_angle_between
 
-# m: the tracker's IK stops within this of the target. At 1 mm, replayed demonstrations strayed up to
-# 0.96 mm from their path; at 0.5 mm, up to 0.96 mm on one of five and 0.5 mm or less on the rest.
-POSITION_TOLERANCE = 5e-4
 # Targets are pulled to within this distance of the base (the world origin) before the QP: the Panda
 # reaches 0.855 m, and daqp finds no solution for a target 1e30 m away (measured; 1e6 m still solves).
 MAX_TARGET_DISTANCE = 2.0  # m
-ROTATION_TOLERANCE = np.deg2rad(0.5)
 
 
 @dataclass(frozen=True)
@@ -156,16 +160,24 @@ class JointRateLimiter:
         self.control = np.asarray(q, dtype=np.float64).copy()
         self.rate = np.zeros(7)
 
-    def advance(self, setpoint: np.ndarray, joint_velocity: np.ndarray | None = None):
-        """(servo targets (n, 7), velocity limit shortened the motion, acceleration limit did)."""
+    def advance(self, setpoint: np.ndarray, joint_velocity: np.ndarray | None = None, substeps: int | None = None):
+        """(servo targets (n, 7), velocity limit shortened the motion, acceleration limit did).
+
+        `substeps` < n: the ramp arrives at the setpoint after that many physics steps instead (what is left
+        of a control period whose target changed part-way through it).
+        """
         velocity = self.rate if joint_velocity is None else np.asarray(joint_velocity, dtype=np.float64)
-        wanted = (np.asarray(setpoint, dtype=np.float64) - self.control) / self.control_period
+        period, fractions = self.control_period, self._fractions
+        if substeps is not None:
+            period = self.control_period * substeps / self.substeps
+            fractions = np.arange(1, substeps + 1)[:, None] / substeps
+        wanted = (np.asarray(setpoint, dtype=np.float64) - self.control) / period
         velocity_scale = _scale_into(wanted, VELOCITY_LIMIT)
         rate = wanted * velocity_scale
         acceleration_scale = _scale_into(rate - velocity, ACCELERATION_LIMIT * SERVO_TIME_CONSTANT)
         rate = velocity + (rate - velocity) * acceleration_scale
         rate = rate * _scale_into(rate, VELOCITY_LIMIT)
-        ramp = self.control + self._fractions * (rate * self.control_period)
+        ramp = self.control + fractions * (rate * period)
         controls = np.clip(ramp, JOINT_LOWER, JOINT_UPPER)
         self.control, self.rate = controls[-1].copy(), rate
         return controls, velocity_scale < 1.0, acceleration_scale < 1.0
@@ -180,10 +192,10 @@ class TcpTargetTracker:
         iterations: int = 10,
         control_period: float = 0.1,
         timestep: float = 0.002,
-        position_cost: float = 1.0,
-        orientation_cost: float = 0.5,
-        posture_cost: float = 1e-4,
-        damping: float = 1e-3,
+        position_cost: float = POSITION_COST,
+        orientation_cost: float = ORIENTATION_COST,
+        posture_cost: float = POSTURE_COST,
+        damping: float = DAMPING,
         nominal_q: np.ndarray = HOME_QPOS,
     ):
         self._ik = _MinkIK(model, position_cost, orientation_cost, posture_cost, damping)
@@ -198,9 +210,11 @@ class TcpTargetTracker:
         self.limiter.reset(q)
 
     def track(
-        self, q_current: np.ndarray, target_pose: np.ndarray, joint_velocity: np.ndarray | None = None
+        self, q_current: np.ndarray, target_pose: np.ndarray, joint_velocity: np.ndarray | None = None,
+        substeps: int | None = None,
     ) -> TrackedStep:
-        """Servo targets for the next control period; `joint_velocity` (rad/s) is the arm's now, if known."""
+        """Servo targets for the next control period; `joint_velocity` (rad/s) is the arm's now, if known;
+        `substeps`: only that many physics steps are left of the period (`JointRateLimiter.advance`)."""
         target_pose = _check_pose(target_pose).copy()
         distance = np.linalg.norm(target_pose[:3])
         if distance > MAX_TARGET_DISTANCE:
@@ -211,7 +225,7 @@ class TcpTargetTracker:
         result = self._ik._iterate(
             target_pose, q_current, self.nominal_q, self.iterations, POSITION_TOLERANCE, ROTATION_TOLERANCE
         )
-        controls, velocity_limited, acceleration_limited = self.limiter.advance(result.q, joint_velocity)
+        controls, velocity_limited, acceleration_limited = self.limiter.advance(result.q, joint_velocity, substeps)
         return TrackedStep(result, controls, velocity_limited, acceleration_limited)
 
 
