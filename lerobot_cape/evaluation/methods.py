@@ -147,6 +147,7 @@ class Job:
     record_plans: bool = False  # keep every planned trajectory (for the 3-D figure)
     inference: dict = field(default_factory=dict)  # settings shared by every job of the run
     tag: str = ""  # tells apart jobs that differ in nothing above but their episodes (the figure's)
+    latency: dict = field(default_factory=dict)  # planning time charged (`realtime.LatencySettings`); {}: none
 
     @property
     def settings(self) -> dict:
@@ -157,4 +158,6 @@ class Job:
     def name(self) -> str:
         settings = "_".join(f"{k}{v}" for k, v in sorted(self.settings.items()) if k != "planner")
         method = re.sub(r"[^A-Za-z0-9]+", "_", self.method).strip("_")  # a file name: "OMPL (true geometry)"
-        return "-".join(p for p in (self.study, method, self.task, settings, self.tag) if p)
+        periods = self.latency.get("periods")
+        latency = f"latency_{self.latency['mode']}{'' if periods is None else periods}" if self.latency else ""
+        return "-".join(p for p in (self.study, method, self.task, settings, self.tag, latency) if p)

@@ -72,9 +72,17 @@ def plan_jobs(config: dict) -> list[Job]:
     strength chosen on validation layouts; a study's own settings (the swept lambda, m, delta, chi) win.
     The trajectory figure is left out: `figure_jobs` plans it once Table I has run (its `"seed": "auto"`
     reads Table I's outcomes).
+    `config["latency"]` (optional; none: the synchronous rollout, which charges no planning time) charges
+    every job's planning time in simulated time (`realtime.LatencySettings`: {"mode": "fixed", "periods": 2},
+    {"mode": "modelled", "calibration": "<cape-calibrate-latency file>"} or {"mode": "measured"}).
     """
     inference = config.get("inference", {})
-    return [dataclasses.replace(job, inference=dict(inference)) for job in _study_jobs(config)]
+    latency = config.get("latency") or {}
+    if latency:
+        from lerobot_cape.evaluation.realtime import LatencySettings
+
+        LatencySettings.from_config(latency)  # a bad field fails before any job runs
+    return [dataclasses.replace(job, inference=dict(inference), latency=dict(latency)) for job in _study_jobs(config)]
 
 
 def _study_jobs(config: dict) -> list[Job]:
@@ -400,6 +408,10 @@ def main(argv: list[str] | None = None) -> None:
         "wall_time_s": round(sum(stages.values()), 1),
         "this_invocation_s": round(time.perf_counter() - started, 1),
     }
+    if config.get("latency"):
+        from lerobot_cape.evaluation.realtime import LatencySettings
+
+        run_info["latency"] = LatencySettings.from_config(config["latency"]).describe()  # the calibration used
     if figure:
         run_info["trajectory_figure"] = {"task": figure["task"], "seed": figure_seed}
     print(write_report(args.out, run_info, job_names))

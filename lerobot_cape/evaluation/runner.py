@@ -33,6 +33,7 @@ from tqdm import tqdm
 from lerobot_cape.constants import ENV_POINT_CLOUD, ENV_POINT_CLOUD_MASK
 from lerobot_cape.dp_guidance.configuration_cape_dp_guidance import CapeDPGuidanceConfig
 from lerobot_cape.envs.metrics import EpisodeMetrics
+from lerobot_cape.envs.panda_clutter_env import CONTROL_PERIOD
 from lerobot_cape.evaluation.classical import CLASSICAL_PLANNERS, load_classical_policy
 from lerobot_cape.evaluation.methods import (
     DIFFUSION_POLICY_PLANNERS,
@@ -40,6 +41,7 @@ from lerobot_cape.evaluation.methods import (
     effective_settings,
     inference_defaults,
 )
+from lerobot_cape.evaluation.realtime import LatencySettings, RealTimeExecutor
 from lerobot_cape.policy.configuration_cape import CapeConfig
 
 ENV_TYPE = "panda_clutter"
@@ -63,6 +65,12 @@ class EpisodeRecord(EpisodeMetrics):
     plans: list[list[list[float]]] | None = None  # every planned trajectory's positions
     obstacle_points: list[list[float]] | None = None  # a subsample of the first cloud, for figures
     obstacles: list[dict] | None = None  # the layout's obstacles (kind, position, size, yaw), for figures
+    time_to_goal_s: float | None = None  # simulated seconds to success; None unless the episode succeeded
+    # Planning time charged (`realtime`, the job's `latency`); None in the synchronous rollout, which charges none.
+    latency_mode: str | None = None
+    latency_s: list[float] | None = None  # each planner call's latency, simulated seconds
+    mean_latency_s: float | None = None
+    held_s: float | None = None  # simulated seconds without a new target (before the first plan, past a plan's end)
 
 
 def load_policy(policy_path: str | Path, env_cfg, overrides: dict):
@@ -120,6 +128,7 @@ def run_job(policy_path: str | Path, job: Job, out_dir: Path, env_kwargs: dict |
     env = envs[ENV_TYPE][0]
     policy, preprocessor, postprocessor = load_policy(policy_path, env_cfg, job.settings)
     env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
+    executor = RealTimeExecutor(LatencySettings.from_config(job.latency)) if job.latency else None
     fps = env.unwrapped.metadata.get("render_fps", 10) if hasattr(env, "unwrapped") else 10
 
     episodes_path = out_dir / "episodes" / f"{job.name}.jsonl"
@@ -139,7 +148,7 @@ def run_job(policy_path: str | Path, job: Job, out_dir: Path, env_kwargs: dict |
                 continue
             render = index < job.videos
             record, frames = _run_episode(env, policy, preprocessor, postprocessor, env_preprocessor,
-                                          env_postprocessor, job, seed, render)
+                                          env_postprocessor, job, seed, render, executor)
             records.append(record)
             log.write(json.dumps(asdict(record)) + "\n")
             log.flush()
@@ -218,16 +227,24 @@ class _EpisodeObserver:
 
 
 def _run_episode(env, policy, preprocessor, postprocessor, env_preprocessor, env_postprocessor,
-                 job: Job, seed: int, render: bool):
+                 job: Job, seed: int, render: bool, executor: RealTimeExecutor | None = None):
     observer = _EpisodeObserver(policy, render, job.record_plans)
     torch.manual_seed(seed)  # the sampler's noise, so a rerun of an episode gives the same outcome
     # The policy's timing lists span its lifetime; this episode's entries are the ones added below.
     first_plans_before, refinements_before = len(policy.first_plan_wall_times), len(policy.refinement_wall_times)
-    # rollout draws a per-step bar that only SLURM turns off; ours counts episodes, so its bar goes.
-    with mock.patch.object(lerobot_eval, "inside_slurm", return_value=True):
-        rollout(_ResetHook(env, observer.on_reset), policy, env_preprocessor, env_postprocessor, preprocessor,
-                postprocessor, seeds=[seed], render_callback=observer.after_env_update,
-                predicted_latents_callback=observer.after_select_action)
+    latency = {}
+    if executor is None:
+        # rollout draws a per-step bar that only SLURM turns off; ours counts episodes, so its bar goes.
+        with mock.patch.object(lerobot_eval, "inside_slurm", return_value=True):
+            rollout(_ResetHook(env, observer.on_reset), policy, env_preprocessor, env_postprocessor, preprocessor,
+                    postprocessor, seeds=[seed], render_callback=observer.after_env_update,
+                    predicted_latents_callback=observer.after_select_action)
+    else:
+        latency = executor.run_episode(
+            env, policy, env_preprocessor, env_postprocessor, preprocessor, postprocessor, seed,
+            on_reset=observer.on_reset, after_env_update=observer.after_env_update,
+            after_plan=observer.after_select_action,
+        ).record_fields(executor.settings)
     wall = time.perf_counter() - observer.started
     metrics = env.call("episode_metrics")[0]
     if metrics is None or metrics.seed != seed:
@@ -248,5 +265,7 @@ def _run_episode(env, policy, preprocessor, postprocessor, env_preprocessor, env
         obstacle_points=(observer.cloud[:: max(1, len(observer.cloud) // 600)].tolist()
                          if job.record_plans else None),
         obstacles=observer.obstacles,
+        time_to_goal_s=metrics.steps * CONTROL_PERIOD if metrics.outcome == "success" else None,
+        **latency,
     )
     return record, observer.frames

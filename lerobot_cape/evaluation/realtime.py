@@ -1,0 +1,368 @@
+"""Latency-charged execution: the arm keeps moving on its committed plan while the planner thinks.
+
+The synchronous rollout (`lerobot_eval.rollout`) stops the simulation while a policy plans. Here simulated
+time runs on, at the physics step's resolution (2 ms), as LeRobot's real-time chunking engine
+(`lerobot.rollout.inference.rtc`) runs a robot:
+
+- A planner call made at the start of control period k (t = k * 0.1 s) sees the observation of time t
+  and returns a chunk of targets, one per control period from period k on. Its chunk takes over at
+  t + L, L the call's latency, rounded up to the next physics step; until then the arm executes what is
+  committed, the previous chunk. Before the first chunk nothing is committed: the arm holds still
+  (`PandaClutterEnv.take_over_at`), and the first chunk, planned from where the arm stands, starts at
+  its arrival.
+- The planner is told the committed prefix, with LeRobot's RTC call: `policy.predict_action_chunk(batch,
+  inference_delay=d, prev_chunk_left_over=left_over)`, `left_over` the not yet executed rest of the
+  previous chunk (normalised, as LeRobot's action queue keeps it) and d the control periods that pass
+  whole before the chunk arrives. The period in which it arrives switches to the new chunk's own target
+  at the arrival's physics step, so a 16 ms and a 90 ms planner do not look alike; for a latency of
+  whole periods, d is RTC's delay ceil(L / period).
+- A chunk that runs out before the next one arrives leaves its last target in force (as LeRobot's robot
+  keeps its last action); that time counts as held, like the time before the first chunk.
+- One call at a time. Observations come once per control period, so the next call starts at the first
+  period boundary at which the policy's schedule asks for one (after m periods of its chunk; "mpd" plans
+  once) and the previous call has arrived.
+
+L comes from `LatencySettings`: "fixed" (given in control periods, for sweeps), "modelled" (the call's
+counted work, `policy.work`, at unit costs calibrated on the machine by `cape-calibrate-latency`:
+deterministic, for the tables) or "measured" (the call's wall time, for demonstrations). In the last two
+the delay d handed to the planner is estimated before the call, as LeRobot's latency tracker does, from
+the episode's earlier calls: the slowest re-plan so far, else the first plan.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from lerobot.envs.utils import NEW_ROLLOUT_OPTION, preprocess_observation
+
+from lerobot_cape.constants import ACTION
+from lerobot_cape.envs.panda_clutter_env import CONTROL_PERIOD
+from lerobot_cape.policy import work
+
+LATENCY_MODES = ("fixed", "modelled", "measured")
+CALIBRATION_VERSION = 1
+# The unit cost every call pays once, whatever it computes (processors, Python, tensor set-up).
+CALL_OVERHEAD = "call"
+UNIT_COSTS = (CALL_OVERHEAD, *work.WORK_ITEMS)
+_LATENCY_KEYS = ("mode", "periods", "calibration")
+
+
+def _require_finite_non_negative(name: str, value) -> float:
+    valid = isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool)
+    if not (valid and math.isfinite(value) and value >= 0):
+        raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class LatencyModel:
+    """Seconds a planning call takes on the calibrated machine: `call` + sum over work items of count * unit cost.
+
+    `calibration` is the file's content (unit costs, the fit's quality, the machine), written into results.
+    """
+
+    unit_costs: dict[str, float]
+    calibration: dict = field(default_factory=dict)
+
+    def seconds(self, counts: dict[str, int]) -> float:
+        return self.unit_costs[CALL_OVERHEAD] + sum(self.unit_costs[item] * counts[item] for item in work.WORK_ITEMS)
+
+    @classmethod
+    def from_calibration(cls, data: dict, source: str = "calibration") -> LatencyModel:
+        """From a calibration's content; a file of another version, or one missing a unit cost, is refused."""
+        if not isinstance(data, dict):
+            raise ValueError(f"{source}: expected a JSON object, got {type(data).__name__}")
+        if data.get("version") != CALIBRATION_VERSION:
+            raise ValueError(f"{source}: version: expected {CALIBRATION_VERSION}, got {data.get('version')!r} "
+                             f"(recalibrate with cape-calibrate-latency)")
+        costs = data.get("unit_costs")
+        if not isinstance(costs, dict):
+            raise ValueError(f"{source}: unit_costs: expected an object of seconds per unit, got {costs!r}")
+        missing = [item for item in UNIT_COSTS if item not in costs]
+        if missing:
+            raise ValueError(f"{source}: unit_costs: expected every unit cost {list(UNIT_COSTS)}, got none for "
+                             f"{missing}")
+        unknown = sorted(set(costs) - set(UNIT_COSTS))
+        if unknown:
+            raise ValueError(f"{source}: unit_costs: expected only {list(UNIT_COSTS)}, got {unknown}")
+        unit_costs = {item: _require_finite_non_negative(f"{source}: unit_costs.{item}", costs[item])
+                      for item in UNIT_COSTS}
+        return cls(unit_costs, data)
+
+    @classmethod
+    def load(cls, path: str | Path) -> LatencyModel:
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"latency.calibration: expected a calibration file (cape-calibrate-latency), got "
+                             f"{str(path)!r}, no such file")
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as error:
+            raise ValueError(f"{path}: expected a JSON calibration, got unreadable JSON ({error})") from error
+        return cls.from_calibration(data, str(path))
+
+
+@dataclass(frozen=True)
+class LatencySettings:
+    """How long a planning call takes in simulated time (the `latency` field of cape-reproduce's config).
+
+    mode: "fixed" (`periods` control periods, 0.1 s each; fractions allowed), "modelled" (the call's work at
+        the unit costs of the `calibration` file) or "measured" (wall clock).
+    """
+
+    mode: str
+    periods: float | None = None
+    calibration: str | None = None
+    model: LatencyModel | None = field(default=None, compare=False, repr=False)
+
+    @classmethod
+    def from_config(cls, config: dict) -> LatencySettings:
+        if not isinstance(config, dict):
+            raise ValueError(f"latency: expected an object {{mode, periods, calibration}}, got {config!r}")
+        unknown = sorted(set(config) - set(_LATENCY_KEYS))
+        if unknown:
+            raise ValueError(f"latency: expected keys among {list(_LATENCY_KEYS)}, got {unknown}")
+        mode = config.get("mode")
+        if mode not in LATENCY_MODES:
+            raise ValueError(f"latency.mode: expected one of {list(LATENCY_MODES)}, got {mode!r}")
+        periods, calibration = config.get("periods"), config.get("calibration")
+        if mode == "fixed":
+            if periods is None:
+                raise ValueError("latency.periods: expected a number of control periods >= 0 for mode 'fixed', "
+                                 "got none")
+            periods = _require_finite_non_negative("latency.periods", periods)
+        elif periods is not None:
+            raise ValueError(f"latency.periods: expected none for mode {mode!r} (only 'fixed' takes it), got "
+                             f"{periods!r}")
+        model = None
+        if mode == "modelled":
+            if calibration is None:
+                raise ValueError("latency.calibration: expected a calibration file for mode 'modelled', got none")
+            model = LatencyModel.load(calibration)
+        elif calibration is not None:
+            raise ValueError(f"latency.calibration: expected none for mode {mode!r} (only 'modelled' takes it), "
+                             f"got {calibration!r}")
+        return cls(mode, periods, None if calibration is None else str(calibration), model)
+
+    def describe(self) -> dict:
+        """What ran, for results: the settings and, when modelled, the calibration used."""
+        described = {"mode": self.mode, "periods": self.periods, "calibration": self.calibration}
+        if self.model is not None:
+            described["calibration_content"] = self.model.calibration
+        return described
+
+
+@dataclass(frozen=True)
+class PlannerCall:
+    """One planning call: made at the start of `period`, told `delay` periods, taking over at physics step
+    `takeover_step` (counted from the episode's start), `latency_s` after it was made; `targets` its chunk
+    (T, 9) in world units, target j for control period `origin` + j."""
+
+    period: int
+    delay: int
+    latency_s: float
+    takeover_step: int
+    work: dict[str, int]
+    origin: int
+    targets: np.ndarray = field(repr=False)
+
+
+@dataclass
+class RealTimeEpisode:
+    """What the executor did in one episode.
+
+    `segments`: per executed control period, the targets it tracked as (first physics step, 9-D target or
+    None for a hold). `held_s`: seconds with no new target (before the first chunk, after a chunk ran out).
+    `time_to_goal_s`: simulated seconds to success, None when the episode did not succeed.
+    """
+
+    calls: list[PlannerCall] = field(default_factory=list)
+    segments: list[list[tuple[int, np.ndarray | None]]] = field(default_factory=list)
+    held_s: float = 0.0
+    outcome: str = "running"
+    time_to_goal_s: float | None = None
+
+    @property
+    def mean_latency_s(self) -> float | None:
+        return float(np.mean([c.latency_s for c in self.calls])) if self.calls else None
+
+    def record_fields(self, settings: LatencySettings) -> dict:
+        """The latency fields of an episode record (`runner.EpisodeRecord`)."""
+        return {"latency_mode": settings.mode, "latency_s": [c.latency_s for c in self.calls],
+                "mean_latency_s": self.mean_latency_s, "held_s": self.held_s}
+
+
+def replan_interval(policy) -> int | None:
+    """Control periods of a chunk executed before the policy asks for the next (None: it plans once)."""
+    config = policy.config
+    if getattr(config, "planner", None) == "mpd":
+        return None
+    for name in ("m", "n_action_steps"):
+        value = getattr(config, name, None)
+        if value is not None:
+            return int(value)
+    raise ValueError(f"policy: expected a config with a re-planning schedule (m or n_action_steps), got "
+                     f"{type(config).__name__}")
+
+
+def require_rtc_policy(policy) -> None:
+    """The call shape of LeRobot's `supports_rtc_inference`, which the executor relies on."""
+    supports = getattr(policy, "supports_rtc", None)
+    try:
+        inspect.signature(policy.predict_action_chunk).bind({}, inference_delay=0, prev_chunk_left_over=None)
+        bound = callable(supports) and supports()
+    except (AttributeError, TypeError, ValueError):
+        bound = False
+    if not bound:
+        raise ValueError(f"policy: expected a policy with LeRobot's real-time chunking interface (supports_rtc() "
+                         f"and predict_action_chunk(batch, inference_delay, prev_chunk_left_over)), got "
+                         f"{type(policy).__name__}")
+
+
+@dataclass
+class _Chunk:
+    """A planner's chunk: its targets in world units and as the policy returned them, target j for period
+    `origin` + j."""
+
+    origin: int
+    targets: np.ndarray  # (T, 9) world
+    normalised: torch.Tensor  # (T, 9)
+
+    def target(self, period: int) -> tuple[np.ndarray, bool]:
+        """The target of `period` and whether the chunk has run out there (its last target held)."""
+        index = period - self.origin
+        return self.targets[min(index, len(self.targets) - 1)], index >= len(self.targets)
+
+    def left_over(self, period: int) -> torch.Tensor:
+        """The not yet executed rest from `period` on; past its end, its last target (which the arm holds)."""
+        return self.normalised[min(period - self.origin, len(self.normalised) - 1):]
+
+
+class RealTimeExecutor:
+    """Runs episodes of a policy on a `panda_clutter` env (a one-env vector env, as `lerobot_eval.rollout`
+    gets) with planning time charged as `settings` says (see the module docstring)."""
+
+    def __init__(self, settings: LatencySettings):
+        self.settings = settings
+
+    def run_episode(
+        self, env, policy, env_preprocessor, env_postprocessor, preprocessor, postprocessor, seed: int,
+        on_reset: Callable | None = None, after_env_update: Callable | None = None,
+        after_plan: Callable | None = None,
+    ) -> RealTimeEpisode:
+        """One episode from `env.reset(seed=[seed])` until it terminates, truncates or reaches the env's
+        horizon. `on_reset(env, observation, info)`, `after_env_update(env)` and `after_plan(policy)` are
+        the runner's hooks (scene set-up, video frames, recorded plans)."""
+        require_rtc_policy(policy)
+        interval = replan_interval(policy)
+        policy.reset()
+        observation, info = env.reset(seed=[seed], options={NEW_ROLLOUT_OPTION: True})
+        if on_reset is not None:
+            on_reset(env, observation, info)
+        if after_env_update is not None:
+            after_env_update(env)
+        substeps = int(round(CONTROL_PERIOD / float(env.call("model")[0].opt.timestep)))
+        max_periods = int(env.call("_max_episode_steps")[0])
+        episode = RealTimeEpisode()
+        committed: _Chunk | None = None
+        pending: tuple[int, _Chunk] | None = None  # (takeover physics step, chunk)
+        next_call: int | None = 0
+        for period in range(max_periods):
+            start = period * substeps
+            if pending is None and next_call is not None and period >= next_call:
+                pending = self._plan(env, policy, observation, period, committed, substeps, episode,
+                                     env_preprocessor, env_postprocessor, preprocessor, postprocessor)
+                if after_plan is not None:
+                    after_plan(policy)
+            # (first physics step, target or None to hold, whether that target is a run-out chunk's last)
+            segments = [(0, *committed.target(period)) if committed is not None else (0, None, False)]
+            if pending is not None and pending[0] < start + substeps:
+                takeover, committed = pending
+                pending = None
+                arrival_period = -(-takeover // substeps)  # the first boundary at or after the arrival
+                next_call = None if interval is None else max(committed.origin + interval, arrival_period)
+                segments.append((takeover - start, *committed.target(period)))
+                if takeover == start:
+                    segments = segments[1:]
+            observation, info = self._execute(env, segments, substeps, episode)
+            if after_env_update is not None:
+                after_env_update(env)
+            outcome = info["final_info"]["outcome"][0] if "final_info" in info else info["outcome"][0]
+            if outcome != "running":
+                episode.outcome = str(outcome)
+                if outcome == "success":
+                    episode.time_to_goal_s = (period + 1) * CONTROL_PERIOD
+                break
+        return episode
+
+    def _plan(self, env, policy, observation, period: int, committed: _Chunk | None, substeps: int,
+              episode: RealTimeEpisode, env_preprocessor, env_postprocessor, preprocessor, postprocessor):
+        """One planner call at the start of `period`: (its takeover physics step, its chunk)."""
+        if committed is None:
+            delay, left_over = 0, None
+        else:
+            # A chunk of T targets takes a delay below T (the contract of `predict_action_chunk`).
+            delay = min(self._expected_delay(episode, substeps), len(committed.targets) - 1)
+            left_over = committed.left_over(period)
+        began, counted = time.perf_counter(), work.snapshot()
+        batch = preprocess_observation(observation)
+        batch["task"] = list(env.call("task_description"))
+        batch = preprocessor(env_preprocessor(batch))
+        with torch.inference_mode():
+            normalised = policy.predict_action_chunk(batch, inference_delay=delay, prev_chunk_left_over=left_over)
+            world = env_postprocessor({ACTION: postprocessor(normalised)})[ACTION]
+        wall, counts = time.perf_counter() - began, work.since(counted)
+        latency = self._latency(wall, counts)
+        takeover = period * substeps + _physics_steps(latency, substeps)
+        # Nothing was committed: the arm held where the plan starts, so the plan starts when it arrives.
+        origin = period if committed is not None else takeover // substeps
+        chunk = _Chunk(origin, world[0].detach().cpu().numpy().astype(np.float64), normalised[0].detach().clone())
+        episode.calls.append(PlannerCall(period, delay, latency, takeover, counts, origin, chunk.targets))
+        return takeover, chunk
+
+    def _expected_delay(self, episode: RealTimeEpisode, substeps: int) -> int:
+        if self.settings.mode == "fixed":
+            return _physics_steps(self.settings.periods * CONTROL_PERIOD, substeps) // substeps
+        replans = [c.latency_s for c in episode.calls[1:]] or [c.latency_s for c in episode.calls]
+        return _physics_steps(max(replans), substeps) // substeps if replans else 0
+
+    def _latency(self, wall: float, counts: dict[str, int]) -> float:
+        if self.settings.mode == "fixed":
+            return self.settings.periods * CONTROL_PERIOD
+        if self.settings.mode == "modelled":
+            return self.settings.model.seconds(counts)
+        return wall
+
+    @staticmethod
+    def _execute(env, segments: list, substeps: int, episode: RealTimeEpisode):
+        """Steps the env through one control period of `segments`; holds (None) the env counts itself."""
+        timestep = CONTROL_PERIOD / substeps
+        ends = [begin for begin, _, _ in segments[1:]] + [substeps]
+        for (begin, _, ran_out), end in zip(segments, ends, strict=True):
+            episode.held_s += (end - begin) * timestep if ran_out else 0.0
+        episode.segments.append([(begin, None if target is None else target.copy()) for begin, target, _ in segments])
+        final = segments[-1][1]
+        if len(segments) == 2:
+            env.call("take_over_at", segments[1][0], segments[0][1])
+        elif final is None:
+            env.call("take_over_at", substeps, None)
+            final = np.asarray(env.call("_tcp_pose")[0], dtype=np.float32)  # held all period: any valid pose
+        observation, _, _, _, info = env.step(np.asarray(final, dtype=np.float32)[None])
+        if "held_s" in info:
+            episode.held_s += float(np.asarray(info["held_s"]).reshape(-1)[0])
+        return observation, info
+
+
+def _physics_steps(seconds: float, substeps: int) -> int:
+    """Physics steps from a call's start to its takeover: the first step at or after `seconds`."""
+    timestep = CONTROL_PERIOD / substeps
+    return max(0, math.ceil(seconds / timestep - 1e-9))
+

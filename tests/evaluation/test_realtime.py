@@ -1,0 +1,237 @@
+"""Latency-charged execution (`evaluation.realtime`): a real tiny `cape` checkpoint on the real MuJoCo env."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.envs.factory import make_env, make_env_config, make_env_pre_post_processors
+from lerobot.scripts.lerobot_eval import rollout
+
+from lerobot_cape.constants import ACTION, OBS_GOAL, OBS_STATE, POSE_DIM
+from lerobot_cape.evaluation import calibrate_latency
+from lerobot_cape.evaluation.methods import Job
+from lerobot_cape.evaluation.realtime import (
+    CALIBRATION_VERSION,
+    UNIT_COSTS,
+    LatencyModel,
+    LatencySettings,
+    RealTimeExecutor,
+)
+from lerobot_cape.evaluation.reproduce import plan_jobs
+from lerobot_cape.evaluation.runner import ENV_TYPE, load_policy, run_job
+from lerobot_cape.policy.configuration_cape import CapeConfig
+from lerobot_cape.policy.modeling_cape import CapePolicy
+from lerobot_cape.policy.processor_cape import make_cape_pre_post_processors
+
+TASK, SEED, STEPS = "concept_full", 0, 10
+PERIOD_STEPS = 50  # physics steps of 2 ms in a 0.1 s control period
+
+
+@pytest.fixture(scope="module")
+def memoryless_checkpoint(tmp_path_factory):
+    """The tiny checkpoint's kind with a state history of one (H = 1): the real-time call's history grows
+    by one state per call, the synchronous rollout's by one per control period; with H = 1 both see the
+    same context, so their plans can be compared exactly."""
+    directory = tmp_path_factory.mktemp("tiny_cape_h1")
+    config = CapeConfig(device="cpu", push_to_hub=False, horizon=16, history_length=1, max_demonstration_length=24,
+                        unet_base_dim=8, unet_dim_mults=(1, 2), context_dim=16, attention_heads=2, time_embed_dim=16,
+                        num_diffusion_steps=10, chi=5, delta=2, m=2)
+    pose = PolicyFeature(type=FeatureType.STATE, shape=(POSE_DIM,))
+    config.input_features = {OBS_STATE: pose, OBS_GOAL: pose}
+    config.output_features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(POSE_DIM,))}
+    stats = {ACTION: {"min": np.r_[0.25, -0.45, 0.0, -np.ones(6)].astype(np.float32),
+                      "max": np.r_[0.75, 0.45, 0.35, np.ones(6)].astype(np.float32)}}
+    torch.manual_seed(0)
+    CapePolicy(config, dataset_stats=stats).save_pretrained(directory)
+    for pipeline in make_cape_pre_post_processors(config, dataset_stats=stats):
+        pipeline.save_pretrained(directory)
+    return directory
+
+
+@pytest.fixture
+def setup(tiny_cape_checkpoint):
+    """`make(**overrides)` -> (env, policy, processors) as `runner.run_job` builds them."""
+    made = []
+
+    def make(max_episode_steps=STEPS, checkpoint=None, **overrides):
+        env_cfg = make_env_config(ENV_TYPE, task=TASK, max_episode_steps=max_episode_steps, point_cloud_size=256)
+        env = make_env(env_cfg, n_envs=1)[ENV_TYPE][0]
+        made.append(env)
+        policy, preprocessor, postprocessor = load_policy(checkpoint or tiny_cape_checkpoint, env_cfg,
+                                                          {"planner": "cape", **overrides})
+        env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
+        return env, policy, (env_preprocessor, env_postprocessor, preprocessor, postprocessor)
+
+    yield make
+    for env in made:
+        env.close()
+
+
+def _run(setup_made, latency: dict, seed=SEED, **hooks):
+    env, policy, processors = setup_made
+    torch.manual_seed(seed)
+    tcp = []
+    episode = RealTimeExecutor(LatencySettings.from_config(latency)).run_episode(
+        env, policy, *processors, seed,
+        after_env_update=lambda e: tcp.append(np.asarray(e.call("_tcp_pose")[0]).copy()), **hooks)
+    return episode, np.array(tcp)
+
+
+def _calibration(tmp_path, **changes) -> str:
+    costs = {"call": 1e-3, "network_calls": 2e-3, "network_rows": 5e-4, "cost_gradients": 1e-3,
+             "nearest_queries": 1e-4, "nearest_points": 1e-6, "arm_predictions": 1e-4}
+    data = {"version": CALIBRATION_VERSION, "unit_costs": costs, **changes}
+    path = tmp_path / "calibration.json"
+    path.write_text(json.dumps(data))
+    return str(path)
+
+
+def test_fixed_latency_zero_reproduces_the_synchronous_rollouts_targets(setup, memoryless_checkpoint):
+    env, policy, processors = setup(checkpoint=memoryless_checkpoint)
+    torch.manual_seed(SEED)
+    synchronous = rollout(env, policy, processors[0], processors[1], processors[2], processors[3], seeds=[SEED])
+    episode, _ = _run((env, policy, processors), {"mode": "fixed", "periods": 0})
+
+    assert episode.held_s == 0.0
+    assert all(len(segments) == 1 for segments in episode.segments)  # every period one target, from its start
+    targets = np.array([segments[0][1] for segments in episode.segments], dtype=np.float32)
+    np.testing.assert_array_equal(targets, synchronous["action"][0, : len(targets)].numpy())
+    assert [call.period for call in episode.calls] == list(range(0, len(targets), policy.config.m))
+
+
+@pytest.mark.parametrize("periods, physics_step", [(0.16, 8), (0.9, 45)])
+def test_the_arm_executes_the_previous_chunk_until_the_new_plan_takes_over_at_its_physics_step(
+        setup, periods, physics_step):
+    episode, _ = _run(setup(), {"mode": "fixed", "periods": periods})
+    first, *replans = episode.calls
+    assert first.takeover_step == physics_step and first.origin == 0  # planned from where the arm held
+    assert episode.segments[0][0][1] is None  # nothing committed: held
+    assert replans, "the episode re-planned"
+    for previous, call in zip(episode.calls, replans, strict=False):
+        assert call.delay == 0  # under one period: no whole period passes before the plan arrives
+        assert call.takeover_step == call.period * PERIOD_STEPS + physics_step
+        (begin, before), (switch, after) = episode.segments[call.period]
+        # the committed (previous) chunk's target until the takeover, the new plan's own from then on
+        assert (begin, switch) == (0, physics_step)
+        np.testing.assert_array_equal(before, previous.targets[call.period - previous.origin])
+        np.testing.assert_array_equal(after, call.targets[call.period - call.origin])
+    assert episode.held_s == pytest.approx(physics_step * 0.002)  # the first plan's latency, nothing else
+
+
+def test_a_16_ms_and_a_90_ms_planner_give_different_trajectories(setup):
+    made = setup()
+    _, fast = _run(made, {"mode": "fixed", "periods": 0.16})
+    _, slow = _run(made, {"mode": "fixed", "periods": 0.9})
+    common = min(len(fast), len(slow))  # one episode may end (collide, succeed) before the other
+    assert common >= 4
+    assert np.abs(fast[:common, :3] - slow[:common, :3]).max() > 1e-3
+
+
+def test_a_latency_of_several_periods_commits_them_and_tells_the_planner(setup):
+    episode, _ = _run(setup(max_episode_steps=14), {"mode": "fixed", "periods": 2.5})
+    first, second = episode.calls[:2]
+    assert first.takeover_step == 125 and first.origin == 2  # held 2.5 periods, then planned from there
+    assert second.period == 4 and second.delay == 2  # periods 4 and 5 pass whole before it arrives
+    assert second.takeover_step == 4 * PERIOD_STEPS + 125
+    for period in (4, 5):  # the committed prefix is executed, not replaced
+        assert len(episode.segments[period]) == 1
+        np.testing.assert_array_equal(episode.segments[period][0][1], first.targets[period - first.origin])
+    assert [begin for begin, _ in episode.segments[6]] == [0, 25]
+
+
+def test_with_no_committed_plan_the_arm_holds_still_and_the_hold_is_counted(setup):
+    episode, tcp = _run(setup(max_episode_steps=5), {"mode": "fixed", "periods": 3})
+    assert list(episode.segments[:3]) == [[(0, None)]] * 3
+    np.testing.assert_allclose(tcp[:4, :3], np.repeat(tcp[:1, :3], 4, axis=0), atol=1e-6)  # no jump, no drift
+    assert episode.held_s == pytest.approx(0.3)
+    assert np.abs(tcp[4, :3] - tcp[0, :3]).max() > 1e-4  # the plan moved it once it arrived
+
+
+def test_a_plan_that_runs_out_before_the_next_leaves_its_last_target_and_counts_as_held(setup):
+    # "mpd" plans once: its 15 targets run out and the last is held until the horizon.
+    episode, _ = _run(setup(max_episode_steps=18, planner="mpd"), {"mode": "fixed", "periods": 0})
+    (call,) = episode.calls
+    executed = [segments[0][1] for segments in episode.segments]
+    assert len(executed) > len(call.targets)
+    assert all(np.array_equal(target, call.targets[-1]) for target in executed[len(call.targets):])
+    assert episode.held_s == pytest.approx(0.1 * (len(executed) - len(call.targets)))
+
+
+def test_modelled_latency_charges_each_calls_counted_work_and_a_rerun_is_identical(setup, tmp_path):
+    made = setup()
+    latency = {"mode": "modelled", "calibration": _calibration(tmp_path)}
+    model = LatencySettings.from_config(latency).model
+    first, first_tcp = _run(made, latency)
+    again, again_tcp = _run(made, latency)
+    assert [c.latency_s for c in first.calls] == [c.latency_s for c in again.calls]
+    assert [c.takeover_step for c in first.calls] == [c.takeover_step for c in again.calls]
+    np.testing.assert_array_equal(first_tcp, again_tcp)
+    for call in first.calls:
+        assert call.work["network_calls"] > 0
+        assert call.latency_s == pytest.approx(model.seconds(call.work))
+    # A first plan (T denoising steps) costs more than a refinement (delta steps).
+    assert first.calls[0].latency_s > first.calls[1].latency_s
+
+
+@pytest.mark.parametrize("latency, message", [
+    ({"mode": "instant"}, r"latency.mode: expected one of \['fixed', 'modelled', 'measured'\], got 'instant'"),
+    ({"mode": "fixed", "periods": -1}, r"latency.periods: expected a finite number >= 0, got -1"),
+    ({"mode": "fixed"}, r"latency.periods: expected a number of control periods >= 0 for mode 'fixed', got none"),
+    ({"mode": "measured", "periods": 2}, r"latency.periods: expected none for mode 'measured'"),
+    ({"mode": "modelled"}, r"latency.calibration: expected a calibration file for mode 'modelled', got none"),
+    ({"mode": "fixed", "periods": 1, "delay": 2}, r"latency: expected keys among .*, got \['delay'\]"),
+])
+def test_bad_latency_settings_are_refused_naming_the_field(latency, message):
+    with pytest.raises(ValueError, match=message):
+        LatencySettings.from_config(latency)
+
+
+def test_a_calibration_of_another_version_or_missing_a_unit_cost_is_refused(tmp_path):
+    with pytest.raises(ValueError, match=rf"version: expected {CALIBRATION_VERSION}, got 0"):
+        LatencyModel.load(_calibration(tmp_path, version=0))
+    path = tmp_path / "partial.json"
+    path.write_text(json.dumps({"version": CALIBRATION_VERSION, "unit_costs": {"call": 1e-3}}))
+    with pytest.raises(ValueError, match=r"unit_costs: expected every unit cost .*, got none for \['network_calls'"):
+        LatencySettings.from_config({"mode": "modelled", "calibration": str(path)})
+    with pytest.raises(ValueError, match="latency.calibration: expected a calibration file .* no such file"):
+        LatencySettings.from_config({"mode": "modelled", "calibration": str(tmp_path / "missing.json")})
+    negative = _calibration(tmp_path, unit_costs=dict.fromkeys(UNIT_COSTS, -1.0))
+    with pytest.raises(ValueError, match=r"unit_costs.call: expected a finite number >= 0, got -1.0"):
+        LatencyModel.load(negative)
+
+
+def test_the_calibration_command_writes_a_file_the_modelled_mode_reads_and_prints_its_fit(
+        tiny_cape_checkpoint, tmp_path, capsys):
+    out = tmp_path / "calibration.json"
+    calibrate_latency.main(["--policy-path", str(tiny_cape_checkpoint), "--methods", "CAPE (paper)",
+                            "--task", TASK, "--episodes", "2", "--max-episode-steps", "6",
+                            "--point-cloud-size", "256", "--out", str(out)])
+    printed = capsys.readouterr().out
+    assert "in_sample:" in printed and "|modelled/measured - 1| median" in printed
+    model = LatencySettings.from_config({"mode": "modelled", "calibration": str(out)}).model
+    assert set(model.unit_costs) == set(UNIT_COSTS)
+    fit = model.calibration["fit"]["in_sample"]
+    assert fit["calls"] >= 4 and 0.5 < fit["total_ratio"] < 2.0
+
+
+def test_reproduce_charges_the_configs_latency_to_every_job_and_records_it(tiny_cape_checkpoint, tmp_path):
+    config = {"table": {"episodes": 1, "tasks": [TASK], "methods": ["CAPE (paper)"]}}
+    (synchronous,) = plan_jobs(config)
+    (charged,) = plan_jobs({**config, "latency": {"mode": "fixed", "periods": 1}})
+    assert synchronous.latency == {} and charged.latency == {"mode": "fixed", "periods": 1}
+    assert charged.name == synchronous.name + "-latency_fixed1"
+    with pytest.raises(ValueError, match="latency.periods: expected a finite number >= 0, got -0.5"):
+        plan_jobs({**config, "latency": {"mode": "fixed", "periods": -0.5}})
+
+    env = {"max_episode_steps": 4, "point_cloud_size": 256}
+    (plain,) = run_job(tiny_cape_checkpoint, Job("CAPE (paper)", TASK, (0,), {"planner": "cape"}), tmp_path, env,
+                       show_progress=False)
+    assert plain.latency_mode is None and plain.held_s is None
+    job = Job("CAPE (paper)", TASK, (0,), {"planner": "cape"}, latency={"mode": "fixed", "periods": 1})
+    (record,) = run_job(tiny_cape_checkpoint, job, tmp_path, env, show_progress=False)
+    assert record.latency_mode == "fixed" and record.mean_latency_s == pytest.approx(0.1)
+    assert record.held_s == pytest.approx(0.1)  # the first plan's period
+    line = json.loads((tmp_path / "episodes" / f"{job.name}.jsonl").read_text())
+    assert {"latency_mode", "latency_s", "mean_latency_s", "held_s", "time_to_goal_s"} <= set(line)
