@@ -159,10 +159,18 @@ def _place_clutter(spec: SceneSpec, rng, goal_tcp, start_tcps, configurations) -
     """Largest obstacles first, each redrawn until it is clear of the base, target, starts and the
     obstacles before it; then those too close to the robot in a start or goal configuration are
     redrawn (rather than the whole layout: with 27 obstacles one of them nearly always is)."""
-    classes = [size_class for size_class, count in spec.counts for _ in range(count)]
+    return place_obstacles(
+        spec.counts, lambda size_class, others: _draw_clear(size_class, others, rng, goal_tcp, start_tcps),
+        configurations)
+
+
+def place_obstacles(counts, draw, configurations) -> tuple[Obstacle, ...] | None:
+    """`counts`' obstacles drawn in order by `draw(size_class, others)` (None: no room), then those too close
+    to the robot in one of `configurations` redrawn among the others; None if that fails."""
+    classes = [size_class for size_class, count in counts for _ in range(count)]
     obstacles: list[Obstacle] = []
     for size_class in classes:
-        obstacle = _draw_clear(size_class, obstacles, rng, goal_tcp, start_tcps)
+        obstacle = draw(size_class, obstacles)
         if obstacle is None:
             return None
         obstacles.append(obstacle)
@@ -171,8 +179,7 @@ def _place_clutter(spec: SceneSpec, rng, goal_tcp, start_tcps, configurations) -
         if not offending:
             return tuple(obstacles)
         for i in sorted(offending):
-            others = obstacles[:i] + obstacles[i + 1 :]
-            obstacle = _draw_clear(classes[i], others, rng, goal_tcp, start_tcps)
+            obstacle = draw(classes[i], obstacles[:i] + obstacles[i + 1 :])
             if obstacle is None:
                 return None
             obstacles[i] = obstacle

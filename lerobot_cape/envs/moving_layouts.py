@@ -51,13 +51,12 @@ from lerobot_cape.envs.layout_generation import (
     GOAL_KEEP_OUT,
     MIN_ROBOT_CLEARANCE,
     OBSTACLE_GAP,
-    ROBOT_CLEARANCE_ROUNDS,
     START_KEEP_OUT,
     TARGET_KEEP_OUT,
     _clear_of,
     _draw_starts,
     _random_obstacle,
-    _too_close_to_robot,
+    place_obstacles,
     write_layouts,
 )
 from lerobot_cape.envs.mjcf import obstacles_model
@@ -307,23 +306,7 @@ def _place_static_clutter(counts, rng, layout: Layout, moving: tuple[MovingObsta
                 return candidate
         return None
 
-    classes = [size_class for size_class, count in counts for _ in range(count)]
-    obstacles: list[Obstacle] = []
-    for size_class in classes:
-        obstacle = draw(size_class, obstacles)
-        if obstacle is None:
-            return None
-        obstacles.append(obstacle)
-    for _ in range(ROBOT_CLEARANCE_ROUNDS):
-        offending = _too_close_to_robot(obstacles, configurations)
-        if not offending:
-            return tuple(obstacles)
-        for i in sorted(offending):
-            obstacle = draw(classes[i], obstacles[:i] + obstacles[i + 1 :])
-            if obstacle is None:
-                return None
-            obstacles[i] = obstacle
-    return None
+    return place_obstacles(counts, draw, configurations)
 
 
 def _draw_task(rng, free: PandaKinematics, scene: str, index: int, seed: int) -> Layout | None:
