@@ -16,6 +16,10 @@ time runs on, at the physics step's resolution (2 ms), as LeRobot's real-time ch
   whole before the chunk arrives. The period in which it arrives switches to the new chunk's own target
   at the arrival's physics step, so a 16 ms and a 90 ms planner do not look alike; for a latency of
   whole periods, d is RTC's delay ceil(L / period).
+- A policy whose `predict_action_chunk` takes `executed_states` (CAPE's: its context is a history of one
+  state per control period) is also given the normalised states observed at the periods between its
+  previous call and this one, which a robot loop logs and RTC does not pass on; with a latency of 0 the
+  episode is then the synchronous rollout's.
 - A chunk that runs out before the next one arrives leaves its last target in force (as LeRobot's robot
   keeps its last action); that time counts as held, like the time before the first chunk.
 - One call at a time. Observations come once per control period, so the next call starts at the first
@@ -43,7 +47,7 @@ import numpy as np
 import torch
 from lerobot.envs.utils import NEW_ROLLOUT_OPTION, preprocess_observation
 
-from lerobot_cape.constants import ACTION
+from lerobot_cape.constants import ACTION, OBS_STATE
 from lerobot_cape.envs.panda_clutter_env import CONTROL_PERIOD
 from lerobot_cape.policy import work
 
@@ -263,6 +267,7 @@ class RealTimeExecutor:
         the runner's hooks (scene set-up, video frames, recorded plans)."""
         require_rtc_policy(policy)
         interval = replan_interval(policy)
+        logs_states = "executed_states" in inspect.signature(policy.predict_action_chunk).parameters
         policy.reset()
         observation, info = env.reset(seed=[seed], options={NEW_ROLLOUT_OPTION: True})
         if on_reset is not None:
@@ -275,11 +280,15 @@ class RealTimeExecutor:
         committed: _Chunk | None = None
         pending: tuple[int, _Chunk] | None = None  # (takeover physics step, chunk)
         next_call: int | None = 0
+        processors = (env_preprocessor, env_postprocessor, preprocessor, postprocessor)
+        observed: list[torch.Tensor] = []  # normalised states of the periods since the last call, this one last
         for period in range(max_periods):
             start = period * substeps
             if pending is None and next_call is not None and period >= next_call:
-                pending = self._plan(env, policy, observation, period, committed, substeps, episode,
-                                     env_preprocessor, env_postprocessor, preprocessor, postprocessor)
+                executed = torch.cat(observed, dim=1)[:, :-1] if episode.calls and observed else None
+                pending = self._plan(env, policy, observation, period, committed, substeps, episode, processors,
+                                     executed)
+                observed = []
                 if after_plan is not None:
                     after_plan(policy)
             # (first physics step, target or None to hold, whether that target is a run-out chunk's last)
@@ -293,6 +302,8 @@ class RealTimeExecutor:
                 if takeover == start:
                     segments = segments[1:]
             observation, info = self._execute(env, segments, substeps, episode)
+            if logs_states:
+                observed.append(_policy_batch(env, observation, env_preprocessor, preprocessor)[OBS_STATE][:, None])
             if after_env_update is not None:
                 after_env_update(env)
             outcome = info["final_info"]["outcome"][0] if "final_info" in info else info["outcome"][0]
@@ -304,20 +315,24 @@ class RealTimeExecutor:
         return episode
 
     def _plan(self, env, policy, observation, period: int, committed: _Chunk | None, substeps: int,
-              episode: RealTimeEpisode, env_preprocessor, env_postprocessor, preprocessor, postprocessor):
-        """One planner call at the start of `period`: (its takeover physics step, its chunk)."""
+              episode: RealTimeEpisode, processors: tuple, executed_states: torch.Tensor | None):
+        """One planner call at the start of `period`: (its takeover physics step, its chunk).
+
+        `executed_states` (1, k, 9): the normalised states of the k periods between the previous call and
+        this one, passed on where not None."""
+        env_preprocessor, env_postprocessor, preprocessor, postprocessor = processors
         if committed is None:
             delay, left_over = 0, None
         else:
             # A chunk of T targets takes a delay below T (the contract of `predict_action_chunk`).
             delay = min(self._expected_delay(episode, substeps), len(committed.targets) - 1)
             left_over = committed.left_over(period)
+        history = {} if executed_states is None else {"executed_states": executed_states}
         began, counted = time.perf_counter(), work.snapshot()
-        batch = preprocess_observation(observation)
-        batch["task"] = list(env.call("task_description"))
-        batch = preprocessor(env_preprocessor(batch))
+        batch = _policy_batch(env, observation, env_preprocessor, preprocessor)
         with torch.inference_mode():
-            normalised = policy.predict_action_chunk(batch, inference_delay=delay, prev_chunk_left_over=left_over)
+            normalised = policy.predict_action_chunk(batch, inference_delay=delay, prev_chunk_left_over=left_over,
+                                                     **history)
             world = env_postprocessor({ACTION: postprocessor(normalised)})[ACTION]
         wall, counts = time.perf_counter() - began, work.since(counted)
         latency = self._latency(wall, counts)
@@ -359,6 +374,13 @@ class RealTimeExecutor:
         if "held_s" in info:
             episode.held_s += float(np.asarray(info["held_s"]).reshape(-1)[0])
         return observation, info
+
+
+def _policy_batch(env, observation, env_preprocessor, preprocessor) -> dict:
+    """An env observation as the policy takes it, through the processors as `lerobot_eval.rollout` runs them."""
+    batch = preprocess_observation(observation)
+    batch["task"] = list(env.call("task_description"))
+    return preprocessor(env_preprocessor(batch))
 
 
 def _physics_steps(seconds: float, substeps: int) -> int:

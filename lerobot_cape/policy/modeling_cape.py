@@ -33,6 +33,8 @@ from lerobot_cape.policy.planning import (
     GuidedDenoiser,
     PriorQualityCheck,
     RecedingHorizonPlanner,
+    executed_before,
+    without_padding,
 )
 from lerobot_cape.policy.trajectory import sample_start_points
 from lerobot_cape.policy.unet import ContextEncoder, TemporalUNet
@@ -147,6 +149,7 @@ class CapePolicy(PreTrainedPolicy):
         batch: dict[str, Tensor],
         inference_delay: int = 0,
         prev_chunk_left_over: Tensor | None = None,
+        executed_states: Tensor | None = None,
         **kwargs,
     ) -> Tensor:
         """The next plan as an action chunk (B, N-1, 9), normalised: waypoints 1..N-1 (waypoint 0 is the
@@ -180,16 +183,34 @@ class CapePolicy(PreTrainedPolicy):
         whenever called: its own schedule calls once per episode). The check starts after the committed
         prefix, which no plan can change.
 
+        The state history (`history_length` H, the model's context) holds one state per control period,
+        the current state last, as `select_action` fills it and as training sees consecutive frames; calls
+        come every m periods or more, so a call adds the periods since the previous one:
+
+        - `executed_states` (B, k, 9), normalised, optional: the states observed at the k control periods
+          between the previous call and this one (the current state, `observation.state`, not included;
+          k = 0: one period has passed). They are appended, then the current state: exact, for an executor
+          that observes every period (`evaluation.realtime`). On the first call after `reset()` they are
+          the states before it, the oldest repeated for the missing past (as training pads an episode).
+        - otherwise, a left-over that is a slice of the last chunk this policy returned, starting at its
+          waypoint k (k waypoints executed since that call, one per period): the executed targets stand
+          for the states the robot passed through (RTC tells the policy nothing else), so the first k - 1
+          of them are appended and the observed state takes the last one's place (k = 0: it replaces the
+          newest entry). Periods in which the arm held because a queue ran out are not seen.
+        - otherwise (the first call, no left-over, a left-over of another origin, or an environment whose
+          left-over is none of the last chunk): one entry per call, the current state, as before.
+
         State: the returned plan becomes the current plan (`planned_trajectory()`, the next call's prior);
-        `reset()` forgets it. The state history (`history_length`) grows by one state per call. Bad
-        input (a negative delay, d >= N-1, a left-over of another shape or with NaN/inf) raises a
-        ValueError naming the argument.
+        `reset()` forgets it and the history. Bad input (a negative delay, d >= N-1, a left-over or
+        executed states of another shape or with NaN/inf) raises a ValueError naming the argument.
         """
         delay = _require_inference_delay(inference_delay, self.config.horizon)
         state = batch.get(OBS_STATE)
-        left_over = _require_left_over(prev_chunk_left_over, len(state) if isinstance(state, Tensor) else None,
-                                       self.config.pose_dim)
-        context, point_cloud = self._observe(batch, history=self._history)
+        batch_size = len(state) if isinstance(state, Tensor) else None
+        left_over = _require_left_over(prev_chunk_left_over, batch_size, self.config.pose_dim)
+        executed = _require_executed_states(executed_states, batch_size, self.config.pose_dim)
+        since_last_call = executed if executed is not None else self._executed_targets(left_over)
+        context, point_cloud = self._observe(batch, history=self._history, since_last_call=since_last_call)
         if self._planner.needs_first_plan:
             validate_goal_differs_from_start(
                 self.model.unnormalize(context.start), self.model.unnormalize(context.goal)
@@ -221,7 +242,27 @@ class CapePolicy(PreTrainedPolicy):
             return None
         return self.model.unnormalize(self._planner.tau_0)
 
-    def _observe(self, batch: dict[str, Tensor], history: deque | None) -> tuple[TaskContext, PointCloud]:
+    def _executed_targets(self, left_over: Tensor | None) -> list[Tensor | None] | None:
+        """Per environment, the entries to append before the current state, inferred from the left-over (see
+        `predict_action_chunk`): the first k - 1 of the k targets executed since the last chunk (the observed
+        state stands for the last), no rows where nothing can be inferred, None for k = 0 (the current state
+        replaces the newest entry). None when no environment adds more than the current state."""
+        plan = self._planner.tau_0
+        if left_over is None or plan is None or not self._history or len(plan) != len(left_over):
+            return None
+        entries = []
+        for b in range(len(plan)):
+            chunk = plan[b, 1:]
+            executed = executed_before(chunk, without_padding(left_over[b]))
+            if executed is None:
+                entries.append(chunk[:0])
+            else:
+                entries.append(chunk[: executed - 1] if executed else None)
+        return None if all(e is not None and not len(e) for e in entries) else entries
+
+    def _observe(
+        self, batch: dict[str, Tensor], history: deque | None, since_last_call: Tensor | list | None = None
+    ) -> tuple[TaskContext, PointCloud]:
         state, goal, cloud, mask = validate_observation(batch, self.config.pose_dim)
         if history is not None and self._planner.tau_0 is not None and len(state) != len(self._planner.tau_0):
             raise ValueError(
@@ -238,6 +279,8 @@ class CapePolicy(PreTrainedPolicy):
         validate_goal_rotation(self.model.unnormalize(goal))
         if history is None:
             history = deque([state] * self.config.history_length, maxlen=self.config.history_length)
+        elif since_last_call is not None:
+            _advance_history(history, state, since_last_call)
         elif not history:
             # As in training, where LeRobot repeats the first frame of an episode for the missing past.
             history.extend([state] * self.config.history_length)
@@ -353,6 +396,46 @@ def _require_left_over(left_over, batch_size: int | None, pose_dim: int) -> Tens
     if not torch.isfinite(left_over).all():
         raise ValueError("prev_chunk_left_over: expected finite waypoints, got NaN or inf")
     return left_over
+
+
+def _require_executed_states(states, batch_size: int | None, pose_dim: int) -> Tensor | None:
+    """The states observed since the last call, (B, k, pose_dim) normalised, or None."""
+    if states is None:
+        return None
+    if not isinstance(states, Tensor):
+        raise ValueError(f"executed_states: expected a tensor (B, k, {pose_dim}) or None, got "
+                         f"{type(states).__name__}")
+    expected_batch = batch_size if batch_size is not None else (states.shape[0] if states.dim() else "B")
+    if states.dim() != 3 or states.shape[0] != expected_batch or states.shape[-1] != pose_dim:
+        raise ValueError(f"executed_states: expected shape ({expected_batch}, k, {pose_dim}) (the batch's size), "
+                         f"got {tuple(states.shape)}")
+    if not states.is_floating_point():
+        raise ValueError(f"executed_states: expected floating-point states, got dtype {states.dtype}")
+    if not torch.isfinite(states).all():
+        raise ValueError("executed_states: expected finite states, got NaN or inf")
+    return states
+
+
+def _advance_history(history: deque, state: Tensor, since_last_call: Tensor | list) -> None:
+    """Appends, per environment, its entries since the last call and then the current state (B, d).
+
+    `since_last_call`: (B, k, d) or a list of one (k_b, d) tensor per environment, None meaning "replace
+    the newest entry". Environments may add different numbers of entries, so the deque of (B, d) states is
+    rebuilt from each environment's last H. An empty history (the first call) is padded with the oldest.
+    """
+    length = history.maxlen
+    past = torch.stack(list(history), dim=1) if history else None
+    rows = []
+    for b, before in enumerate(since_last_call):
+        newest = state[b : b + 1]
+        entries = newest if before is None else torch.cat([before.to(state), newest])
+        if past is None:
+            kept = entries[:1].expand(length, -1)
+        else:
+            kept = past[b, : length - 1] if before is None else past[b]
+        rows.append(torch.cat([kept, entries])[-length:])
+    history.clear()
+    history.extend(torch.stack(rows).unbind(dim=1))
 
 
 def _require_readable_processor_files(directory: Path) -> None:

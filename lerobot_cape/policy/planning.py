@@ -187,6 +187,16 @@ def offset_in(chunk: Tensor, rows: Tensor) -> int | None:
     return None
 
 
+def executed_before(chunk: Tensor, rows: Tensor) -> int | None:
+    """How many of `chunk`'s waypoints were executed before `rows`, the not yet executed rest of it that
+    LeRobot's queue hands back (padding removed, maybe cut short): where `rows` end the chunk, the start of
+    that suffix (a plan's tail repeats its goal, so the first match could start too early), else the start
+    of the first slice equal to `rows`; None if `rows` is empty or no slice of `chunk`."""
+    if 0 < len(rows) <= len(chunk) and torch.equal(chunk[len(chunk) - len(rows) :], rows):
+        return len(chunk) - len(rows)
+    return offset_in(chunk, rows)
+
+
 def repeat_cloud(point_cloud: PointCloud, k: int) -> PointCloud:
     """Each environment's cloud repeated k times (rows b*k .. b*k+k-1)."""
     joints = point_cloud.arm_joints

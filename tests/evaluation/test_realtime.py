@@ -5,11 +5,9 @@ import json
 import numpy as np
 import pytest
 import torch
-from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.factory import make_env, make_env_config, make_env_pre_post_processors
 from lerobot.scripts.lerobot_eval import rollout
 
-from lerobot_cape.constants import ACTION, OBS_GOAL, OBS_STATE, POSE_DIM
 from lerobot_cape.evaluation import calibrate_latency
 from lerobot_cape.evaluation.methods import Job
 from lerobot_cape.evaluation.realtime import (
@@ -21,33 +19,9 @@ from lerobot_cape.evaluation.realtime import (
 )
 from lerobot_cape.evaluation.reproduce import plan_jobs
 from lerobot_cape.evaluation.runner import ENV_TYPE, load_policy, run_job
-from lerobot_cape.policy.configuration_cape import CapeConfig
-from lerobot_cape.policy.modeling_cape import CapePolicy
-from lerobot_cape.policy.processor_cape import make_cape_pre_post_processors
 
 TASK, SEED, STEPS = "concept_full", 0, 10
 PERIOD_STEPS = 50  # physics steps of 2 ms in a 0.1 s control period
-
-
-@pytest.fixture(scope="module")
-def memoryless_checkpoint(tmp_path_factory):
-    """The tiny checkpoint's kind with a state history of one (H = 1): the real-time call's history grows
-    by one state per call, the synchronous rollout's by one per control period; with H = 1 both see the
-    same context, so their plans can be compared exactly."""
-    directory = tmp_path_factory.mktemp("tiny_cape_h1")
-    config = CapeConfig(device="cpu", push_to_hub=False, horizon=16, history_length=1, max_demonstration_length=24,
-                        unet_base_dim=8, unet_dim_mults=(1, 2), context_dim=16, attention_heads=2, time_embed_dim=16,
-                        num_diffusion_steps=10, chi=5, delta=2, m=2)
-    pose = PolicyFeature(type=FeatureType.STATE, shape=(POSE_DIM,))
-    config.input_features = {OBS_STATE: pose, OBS_GOAL: pose}
-    config.output_features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(POSE_DIM,))}
-    stats = {ACTION: {"min": np.r_[0.25, -0.45, 0.0, -np.ones(6)].astype(np.float32),
-                      "max": np.r_[0.75, 0.45, 0.35, np.ones(6)].astype(np.float32)}}
-    torch.manual_seed(0)
-    CapePolicy(config, dataset_stats=stats).save_pretrained(directory)
-    for pipeline in make_cape_pre_post_processors(config, dataset_stats=stats):
-        pipeline.save_pretrained(directory)
-    return directory
 
 
 @pytest.fixture
@@ -55,11 +29,11 @@ def setup(tiny_cape_checkpoint):
     """`make(**overrides)` -> (env, policy, processors) as `runner.run_job` builds them."""
     made = []
 
-    def make(max_episode_steps=STEPS, checkpoint=None, **overrides):
+    def make(max_episode_steps=STEPS, **overrides):
         env_cfg = make_env_config(ENV_TYPE, task=TASK, max_episode_steps=max_episode_steps, point_cloud_size=256)
         env = make_env(env_cfg, n_envs=1)[ENV_TYPE][0]
         made.append(env)
-        policy, preprocessor, postprocessor = load_policy(checkpoint or tiny_cape_checkpoint, env_cfg,
+        policy, preprocessor, postprocessor = load_policy(tiny_cape_checkpoint, env_cfg,
                                                           {"planner": "cape", **overrides})
         env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
         return env, policy, (env_preprocessor, env_postprocessor, preprocessor, postprocessor)
@@ -88,8 +62,11 @@ def _calibration(tmp_path, **changes) -> str:
     return str(path)
 
 
-def test_fixed_latency_zero_reproduces_the_synchronous_rollouts_targets(setup, memoryless_checkpoint):
-    env, policy, processors = setup(checkpoint=memoryless_checkpoint)
+def test_fixed_latency_zero_reproduces_the_synchronous_rollouts_targets(setup):
+    # The tiny checkpoint's history of H = 4 states, one per control period in both: the executor tells the
+    # policy the states of the periods between its calls (`executed_states`).
+    env, policy, processors = setup()
+    assert policy.config.history_length > policy.config.m > 1
     torch.manual_seed(SEED)
     synchronous = rollout(env, policy, processors[0], processors[1], processors[2], processors[3], seeds=[SEED])
     episode, _ = _run((env, policy, processors), {"mode": "fixed", "periods": 0})

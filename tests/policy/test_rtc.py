@@ -15,6 +15,7 @@ from lerobot_cape.constants import ACTION, OBS_GOAL, OBS_STATE
 from lerobot_cape.envs.panda_clutter_env import CONTROL_PERIOD, PandaClutterEnv
 from lerobot_cape.policy.diffusion import TaskContext
 from lerobot_cape.policy.modeling_cape import CapePolicy
+from lerobot_cape.policy.planning import executed_before
 from lerobot_cape.policy.processor_cape import make_cape_pre_post_processors
 
 from .helpers import NetworkPassCounter, stats_of, task_in_workspace, tiny_config
@@ -22,10 +23,14 @@ from .helpers import NetworkPassCounter, stats_of, task_in_workspace, tiny_confi
 PLANNERS = ["cape", "mpd_refine", "mpd", "dp_guidance"]
 
 
-def _chunk(policy, observation, delay=0, left_over=None):
+def _chunk(policy, observation, delay=0, left_over=None, **kwargs):
+    return policy.predict_action_chunk(_normalised(policy, observation), inference_delay=delay,
+                                       prev_chunk_left_over=left_over, **kwargs)
+
+
+def _normalised(policy, observation) -> dict:
     preprocessor, _ = make_cape_pre_post_processors(policy.config, dataset_stats=stats_of(policy))
-    return policy.predict_action_chunk(preprocessor(dict(observation)), inference_delay=delay,
-                                       prev_chunk_left_over=left_over)
+    return preprocessor(dict(observation))
 
 
 def test_a_cape_policy_qualifies_for_lerobots_rtc_engine(make_policy):
@@ -147,6 +152,127 @@ def test_bad_rtc_arguments_name_the_argument(make_policy, tiny_dataset_stats, de
     with pytest.raises(ValueError, match=message):
         _chunk(policy, task_in_workspace(tiny_dataset_stats), delay, left_over)
     assert policy.planned_trajectory() is None
+
+
+# --- The state history: one entry per control period, as select_action keeps it and training sees it ----
+
+
+def _seen_histories(policy) -> list[torch.Tensor]:
+    """The state histories (B, H, 9) the network is conditioned on, one per pass of its context encoder."""
+    seen = []
+    policy.model.context_encoder.register_forward_hook(lambda module, inputs, output: seen.append(inputs[2].clone()))
+    return seen
+
+
+def _moved(observation: dict, metres: float) -> dict:
+    """The same task observed with the arm `metres` further along x."""
+    moved = dict(observation)
+    moved[OBS_STATE] = observation[OBS_STATE].clone()
+    moved[OBS_STATE][:, 0] += metres
+    return moved
+
+
+@pytest.mark.parametrize("executed", [1, 2, 3, 12])
+def test_a_call_after_k_executed_waypoints_adds_k_entries_the_executed_targets_then_the_observed_state(
+    make_policy, tiny_dataset_stats, executed
+):
+    policy = make_policy(planner="cape")
+    seen = _seen_histories(policy)
+    observation = task_in_workspace(tiny_dataset_stats)
+    first = _chunk(policy, observation)
+    start = _normalised(policy, observation)[OBS_STATE]
+    later = _moved(observation, 0.01)
+    # As LeRobot's queue hands it over: the first `executed` waypoints consumed, the rest cut to 10 rows
+    # or, near the chunk's end, zero-padded to them.
+    left_over = _normalize_prev_actions_length(first[0, executed : executed + 10].clone(), target_steps=10)
+    _chunk(policy, later, 1, left_over)
+    H = policy.config.history_length
+    # The target of each executed period but the last stands for the state it led to; the observed state
+    # stands for the last.
+    expected = torch.cat([start.unsqueeze(1).expand(-1, H, -1), first[:, : executed - 1],
+                          _normalised(policy, later)[OBS_STATE].unsqueeze(1)], dim=1)[:, -H:]
+    assert torch.equal(seen[-1], expected)
+
+
+def _history_after_three_calls(policy, observation, third_left_over) -> tuple[torch.Tensor, torch.Tensor]:
+    """(the history seen by a third call given `third_left_over(second_chunk)`, the history of the second)."""
+    seen = _seen_histories(policy)
+    first = _chunk(policy, observation)
+    second = _chunk(policy, _moved(observation, 0.01), 1, first[0, 3:13].clone())  # 3 periods later
+    after_second = seen[-1]
+    _chunk(policy, _moved(observation, 0.02), 1, third_left_over(second))
+    return seen[-1], after_second
+
+
+def test_a_call_with_nothing_executed_since_the_last_replaces_its_newest_history_entry(
+    make_policy, tiny_dataset_stats
+):
+    policy = make_policy(planner="cape")
+    observation = task_in_workspace(tiny_dataset_stats)
+    history, before = _history_after_three_calls(policy, observation, lambda second: second[0].clone())
+    third_state = _normalised(policy, _moved(observation, 0.02))[OBS_STATE]
+    assert torch.equal(history[:, :-1], before[:, :-1]) and torch.equal(history[:, -1], third_state)
+
+
+@pytest.mark.parametrize("left_over", ["none", "foreign", "padding only"])
+def test_where_nothing_tells_the_executed_periods_a_call_adds_one_history_entry(
+    make_policy, tiny_dataset_stats, left_over
+):
+    policy = make_policy(planner="cape")
+    observation = task_in_workspace(tiny_dataset_stats)
+    foreign = _chunk(make_policy(planner="mpd"), observation)[0, :6]
+    given = {"none": lambda second: None, "foreign": lambda second: foreign,
+             "padding only": lambda second: torch.zeros(10, 9)}[left_over]
+    history, before = _history_after_three_calls(policy, observation, given)
+    third_state = _normalised(policy, _moved(observation, 0.02))[OBS_STATE]
+    assert torch.equal(history[:, :-1], before[:, 1:]) and torch.equal(history[:, -1], third_state)
+
+
+def test_executed_states_are_appended_instead_of_the_executed_targets(make_policy, tiny_dataset_stats):
+    policy = make_policy(planner="cape")
+    seen = _seen_histories(policy)
+    observation = task_in_workspace(tiny_dataset_stats)
+    first = _chunk(policy, observation)
+    start = _normalised(policy, observation)[OBS_STATE]
+    between = torch.stack([_normalised(policy, _moved(observation, d))[OBS_STATE] for d in (0.003, 0.006)], dim=1)
+    later = _normalised(policy, _moved(observation, 0.01))[OBS_STATE]
+    # The left-over says 5 periods; the executor observed 3 (2 between the calls, then the current one).
+    _chunk(policy, _moved(observation, 0.01), 1, first[0, 5:15].clone(), executed_states=between)
+    assert torch.equal(seen[-1], torch.cat([start.unsqueeze(1), between, later.unsqueeze(1)], dim=1))
+
+
+def test_executed_states_on_the_first_call_are_the_past_with_the_oldest_repeated(make_policy, tiny_dataset_stats):
+    policy = make_policy(planner="cape")
+    seen = _seen_histories(policy)
+    observation = task_in_workspace(tiny_dataset_stats)
+    past = torch.stack([_normalised(policy, _moved(observation, -d))[OBS_STATE] for d in (0.006, 0.003)], dim=1)
+    _chunk(policy, observation, executed_states=past)
+    now = _normalised(policy, observation)[OBS_STATE].unsqueeze(1)
+    assert torch.equal(seen[-1], torch.cat([past[:, :1], past, now], dim=1))
+
+
+@pytest.mark.parametrize(("states", "message"), [
+    (torch.zeros(1, 2, 7), r"executed_states: expected shape \(1, k, 9\) \(the batch's size\), got \(1, 2, 7\)"),
+    (torch.zeros(2, 2, 9), r"executed_states: expected shape \(1, k, 9\)"),
+    (torch.zeros(2, 9), r"executed_states: expected shape \(1, k, 9\)"),
+    (torch.full((1, 2, 9), float("nan")), "executed_states: expected finite states, got NaN or inf"),
+    (torch.zeros(1, 2, 9, dtype=torch.long), "executed_states: expected floating-point states"),
+    (np.zeros((1, 2, 9)), "executed_states: expected a tensor"),
+])
+def test_bad_executed_states_name_the_field(make_policy, tiny_dataset_stats, states, message):
+    policy = make_policy()
+    with pytest.raises(ValueError, match=message):
+        _chunk(policy, task_in_workspace(tiny_dataset_stats), executed_states=states)
+    assert policy.planned_trajectory() is None and not policy._history
+
+
+def test_the_executed_count_of_a_left_over_at_the_goal_is_its_suffixs_start():
+    goal, a, b = torch.ones(9), torch.zeros(9), torch.full((9,), 0.5)
+    chunk = torch.stack([a, b, goal, goal, goal])
+    assert executed_before(chunk, chunk[3:]) == 3  # not 2, the first slice equal to (goal, goal)
+    assert executed_before(chunk, chunk[1:3]) == 1
+    assert executed_before(chunk, torch.stack([b, a])) is None
+    assert executed_before(chunk, chunk[:0]) is None
 
 
 # --- LeRobot's RTC queue and latency tracker driving the MuJoCo env ------------------------------------
