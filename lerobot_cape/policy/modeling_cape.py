@@ -391,11 +391,7 @@ def _require_left_over(left_over, batch_size: int | None, pose_dim: int) -> Tens
             f"prev_chunk_left_over: expected shape (T, {pose_dim}) or ({expected_batch}, T, {pose_dim}) (the "
             f"batch's size), got {given}"
         )
-    if not left_over.is_floating_point():
-        raise ValueError(f"prev_chunk_left_over: expected floating-point waypoints, got dtype {left_over.dtype}")
-    if not torch.isfinite(left_over).all():
-        raise ValueError("prev_chunk_left_over: expected finite waypoints, got NaN or inf")
-    return left_over
+    return _require_finite_poses("prev_chunk_left_over", left_over, "waypoints")
 
 
 def _require_executed_states(states, batch_size: int | None, pose_dim: int) -> Tensor | None:
@@ -409,11 +405,16 @@ def _require_executed_states(states, batch_size: int | None, pose_dim: int) -> T
     if states.dim() != 3 or states.shape[0] != expected_batch or states.shape[-1] != pose_dim:
         raise ValueError(f"executed_states: expected shape ({expected_batch}, k, {pose_dim}) (the batch's size), "
                          f"got {tuple(states.shape)}")
-    if not states.is_floating_point():
-        raise ValueError(f"executed_states: expected floating-point states, got dtype {states.dtype}")
-    if not torch.isfinite(states).all():
-        raise ValueError("executed_states: expected finite states, got NaN or inf")
-    return states
+    return _require_finite_poses("executed_states", states, "states")
+
+
+def _require_finite_poses(name: str, poses: Tensor, what: str) -> Tensor:
+    """`poses` itself when it holds finite floating-point values; a ValueError naming `name` otherwise."""
+    if not poses.is_floating_point():
+        raise ValueError(f"{name}: expected floating-point {what}, got dtype {poses.dtype}")
+    if not torch.isfinite(poses).all():
+        raise ValueError(f"{name}: expected finite {what}, got NaN or inf")
+    return poses
 
 
 def _advance_history(history: deque, state: Tensor, since_last_call: Tensor | list) -> None:
