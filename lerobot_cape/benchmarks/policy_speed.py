@@ -18,14 +18,33 @@ checkpoint's normalisation.)
 The escalation path: the check alone, and each rung of the ladder (K candidates in one batched call,
 beside K separate calls for comparison), timed directly on the same observation, since how often the
 check fires depends on the scene and the network.
+
+`--profile` prints, for CAPE (Table I's row with the main job's shared inference settings, `inference` of
+the bundled reproduce_full config), where the time of each refinement, first plan and batched draw of
+plans from noise (a fresh escalation rung, or the first plan's best-of-K draw) goes: the network (U-Net
+evaluations), the collision cost's gradient (sphere centres, penetration and autograd), the nearest-point
+search, the arm predictor (`ArmPathPredictor.predict`), the prior-quality check (firing and the
+candidates' ranking), and the remainder (Python and tensor overhead of the loop). Sections are
+exclusive: a nearest-point search or an arm prediction inside the cost or the check counts as itself.
+It profiles the synthetic slab and, with `--checkpoint`, real validation episodes of `--task`.
+`--checkpoint random` saves a freshly initialised policy of the default size with the main job's
+checkpoint settings (`reproduce.checkpoint_inference`) to a temporary folder and uses it: the network's
+time does not depend on its weights, but how often the check fires and escalates does (an untrained
+network's plans collide more), so figures from it say so.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
+import json
 import os
 import statistics
+import tempfile
 import time
+from contextlib import ExitStack, contextmanager
+from pathlib import Path
+from unittest import mock
 
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
@@ -40,9 +59,12 @@ from lerobot_cape.constants import (
     POSE_DIM,
 )
 from lerobot_cape.evaluation.methods import METHODS
+from lerobot_cape.policy import diffusion, planning, work
 from lerobot_cape.policy.configuration_cape import CapeConfig
-from lerobot_cape.policy.modeling_cape import CapePolicy
-from lerobot_cape.policy.planning import batched_candidates
+from lerobot_cape.policy.modeling_cape import CapeModel, CapePolicy
+from lerobot_cape.policy.nearest import NearestPointIndex
+from lerobot_cape.policy.planning import PriorQualityCheck, RecedingHorizonPlanner, batched_candidates
+from lerobot_cape.robot.arm_path import ArmPathPredictor
 from lerobot_cape.robot.ik import solve_ik
 from lerobot_cape.robot.panda_model import HOME_QPOS
 
@@ -152,10 +174,196 @@ def measure_task(checkpoint: str, method: str, task: str, episodes: int) -> tupl
     return first, [t for r in records for t in r.refinement_s or []]
 
 
+def main_job_config() -> dict:
+    """The bundled config of the main job (reproduce_full): its shared `inference` and its checkpoint's."""
+    from lerobot_cape.evaluation.reproduce import resolve_config
+
+    return json.loads(resolve_config("reproduce_full").read_text())
+
+
+def fresh_checkpoint(directory: Path) -> Path:
+    """A freshly initialised `cape` checkpoint of the default size in `directory`, with the main job's
+    checkpoint settings (`reproduce.checkpoint_inference`) and workspace-sized action statistics."""
+    from lerobot_cape.evaluation.reproduce import checkpoint_inference
+    from lerobot_cape.policy.processor_cape import make_cape_pre_post_processors
+
+    config = CapeConfig(device="cpu", push_to_hub=False, **checkpoint_inference(main_job_config()))
+    pose = PolicyFeature(type=FeatureType.STATE, shape=(POSE_DIM,))
+    config.input_features = {OBS_STATE: pose, OBS_GOAL: pose}
+    config.output_features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(POSE_DIM,))}
+    stats = {ACTION: {"min": torch.tensor(_WORKSPACE_LOW), "max": torch.tensor(_WORKSPACE_HIGH)}}
+    torch.manual_seed(0)
+    CapePolicy(config, dataset_stats=stats).save_pretrained(directory)
+    for pipeline in make_cape_pre_post_processors(config, dataset_stats=stats):
+        pipeline.save_pretrained(directory)
+    return directory
+
+
+# --- The profile (`--profile`) ---
+
+# The timed functions of a planning call, by section; every other function's time is its caller's.
+_SECTIONS: tuple[tuple[object, str, str], ...] = (
+    (CapeModel, "eps", "network"),
+    (CapeModel, "condition", "network"),  # the context's encoding, once per denoising call
+    (diffusion, "guidance_gradient", "collision cost"),
+    (NearestPointIndex, "query", "nearest-point search"),
+    (ArmPathPredictor, "predict", "arm predictor"),
+    (PriorQualityCheck, "select", "prior check"),
+)
+SECTIONS = ("network", "collision cost", "nearest-point search", "arm predictor", "prior check", "remainder")
+
+
+def _draw_phase(denoiser, context, point_cloud, k, level, *args, **kwargs) -> str:
+    if level == denoiser.schedule.num_diffusion_steps:
+        return f"{k} plans from noise in one call (a fresh rung; the first plan's draw)"
+    return f"rung re-noised to {level}, {k} candidates in one call"
+
+
+# The calls profiled as a whole, with the section of their own time (a phase inside another counts in
+# both). A refinement whose check passes is its denoising and one check: what a trained network's
+# median refinement is (an untrained one's plans collide, and its refinements escalate).
+_PHASES: tuple[tuple[object, str, str, object], ...] = (
+    (RecedingHorizonPlanner, "_first_plan", "remainder", lambda *args, **kwargs: "first plan"),
+    (RecedingHorizonPlanner, "_replan", "remainder", lambda *args, **kwargs: "refinement"),
+    (planning, "prior_seeded_refinement", "remainder",
+     lambda denoiser, tau_0, m, delta, *args, **kwargs: f"prior-seeded denoising from level {delta}, "
+                                                          f"{len(tau_0)} trajectories (a refinement before its check)"),
+    (PriorQualityCheck, "fires", "prior check", lambda *args, **kwargs: "prior check, one call"),
+    (planning, "batched_candidates", "remainder", _draw_phase),
+)
+
+
+def _synchronise() -> None:
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        torch.cuda.synchronize()
+
+
+class PlanningProfile:
+    """Exclusive wall time (time.perf_counter) per section of every phase called while `installed()`.
+
+    A section's time excludes the timed sections it calls; a phase's own time, and that of everything
+    untimed it calls (the denoising loop, the posterior mean, resampling), is its remainder.
+    """
+
+    def __init__(self):
+        self.calls: dict[str, list[dict[str, float]]] = {}
+        self._children: list[float] = []  # time spent in timed callees, one entry per open timed call
+        self._open: list[dict] = []  # the records of the open phases
+
+    def _timed(self, function, section: str, phase=None):
+        @functools.wraps(function)
+        def timed(*args, **kwargs):
+            if phase is not None:
+                self._open.append({"phase": phase(*args, **kwargs), "work": work.snapshot(),
+                                   **dict.fromkeys(SECTIONS, 0.0)})
+            self._children.append(0.0)
+            _synchronise()
+            begin = time.perf_counter()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                _synchronise()
+                elapsed = time.perf_counter() - begin
+                own = elapsed - self._children.pop()
+                if self._children:
+                    self._children[-1] += elapsed
+                for record in self._open:
+                    record[section] += own
+                if phase is not None:
+                    record = self._open.pop()
+                    record.update(total=elapsed, work=work.since(record["work"]))
+                    self.calls.setdefault(record.pop("phase"), []).append(record)
+
+        return timed
+
+    @contextmanager
+    def installed(self):
+        with ExitStack() as stack:
+            for owner, name, section in _SECTIONS:
+                stack.enter_context(mock.patch.object(owner, name, self._timed(getattr(owner, name), section)))
+            for owner, name, section, phase in _PHASES:
+                stack.enter_context(mock.patch.object(owner, name, self._timed(getattr(owner, name), section, phase)))
+            yield self
+
+    def report(self, indent: str = "  ") -> None:
+        order = ("refinement", "prior-seeded denoising from level", "prior check", "first plan", "rung")
+        rank = {phase: next((i for i, p in enumerate(order) if phase.startswith(p)), len(order)) for phase in self.calls}
+        for phase in sorted(self.calls, key=lambda p: (rank[p], p)):
+            records = self.calls[phase]
+            totals = [r["total"] * 1000 for r in records]
+            mean = statistics.mean(totals)
+            print(f"{indent}{phase}: {len(records)} calls, median {statistics.median(totals):8.2f} ms, "
+                  f"mean {mean:8.2f} ms; where the mean goes:")
+            parts = [f"{s} {1000 * statistics.mean(r[s] for r in records):.2f} ms "
+                     f"({100000 * statistics.mean(r[s] for r in records) / mean:.0f}%)" for s in SECTIONS]
+            print(f"{indent}  " + ", ".join(parts))
+            counts = {item: statistics.mean(r["work"][item] for r in records) for item in work.WORK_ITEMS}
+            print(f"{indent}  per call: {counts['network_calls']:.1f} network evaluations "
+                  f"({counts['network_rows']:.1f} trajectories), {counts['cost_gradients']:.1f} cost gradients, "
+                  f"{counts['nearest_queries']:.1f} nearest-point searches ({counts['nearest_points']:.0f} "
+                  f"points), {counts['arm_predictions']:.1f} arm-predicted waypoints")
+
+
+def profile_synthetic(settings: dict, observation: dict, episodes: int, steps: int) -> PlanningProfile:
+    """The profile of `episodes` episodes of `steps` calls on the synthetic observation (after a warm-up
+    episode), and of `episodes` batched draws of plans from noise there."""
+    policy = _random_policy(settings)
+    measure(policy, observation, 1, steps)
+    profile = PlanningProfile()
+    with profile.installed():
+        measure(policy, observation, episodes, steps)  # its reset binds the timed network
+        torch.manual_seed(0)
+        with torch.inference_mode():
+            context, cloud = policy._observe(observation, history=None)
+            denoiser, c = policy.model.denoiser(), policy.config
+            for _ in range(episodes):
+                planning.batched_candidates(denoiser, context, cloud, c.escalation_candidates,
+                                            c.num_diffusion_steps, c.horizon)
+    return profile
+
+
+def profile_task(checkpoint: str, task: str, episodes: int, inference: dict) -> tuple[PlanningProfile, list]:
+    """The profile of CAPE's (Table I's row, the main job's `inference`) real validation episodes of
+    `task`, after one warm-up episode; and their records."""
+    from lerobot_cape.evaluation.methods import Job, method_settings
+    from lerobot_cape.evaluation.reproduce import spread_episodes
+    from lerobot_cape.evaluation.runner import run_job
+
+    def run(seeds: tuple[int, ...], tag: str) -> list:
+        job = Job("CAPE", task, seeds, method_settings("CAPE", task), "benchmark", inference=inference, tag=tag)
+        with tempfile.TemporaryDirectory() as out:
+            return run_job(checkpoint, job, Path(out), {"layout_split": "validation"}, show_progress=False)
+
+    run(spread_episodes(1), "warmup")
+    profile = PlanningProfile()
+    with profile.installed():
+        records = run(spread_episodes(episodes), "profile")
+    return profile, records
+
+
+def print_profiles(args, observation: dict, checkpoint: str | None, checkpoint_label: str) -> None:
+    inference = main_job_config().get("inference", {})
+    settings = {**METHODS["CAPE"], **inference}
+    print(f"profile: CAPE with the main job's inference {json.dumps(inference)}, one torch thread "
+          f"({torch.get_num_threads()}), 1-min load average {os.getloadavg()[0]:.2f}")
+    print(f"synthetic slab, random network of the default size ({args.episodes} episodes of {args.steps} calls):")
+    profile_synthetic(settings, observation, args.episodes, args.steps).report()
+    if checkpoint:
+        profile, records = profile_task(checkpoint, args.task, args.task_episodes, inference)
+        outcomes = ", ".join(f"seed {r.seed} {r.outcome} in {r.steps} steps" for r in records)
+        print(f"checkpoint {checkpoint_label}, {args.task_episodes} validation episodes of {args.task} "
+              f"(after a warm-up episode; {outcomes}):")
+        profile.report()
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", default=None,
-                        help="a pretrained_model directory: also time real episodes of --task with it")
+                        help="a pretrained_model directory: also time real episodes of --task with it ('random': "
+                             "a freshly initialised one of the default size, saved to a temporary folder)")
+    parser.add_argument("--profile", action="store_true",
+                        help="only print where CAPE's planning time goes (synthetic slab; with --checkpoint, "
+                             "real episodes of --task too)")
     parser.add_argument("--points", type=int, default=2048, help="obstacle points in the cloud")
     parser.add_argument("--episodes", type=int, default=10, help="episodes per planner (one first plan each)")
     parser.add_argument("--steps", type=int, default=21, help="select_action calls per episode")
@@ -170,6 +378,18 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
 
     observation = _observation(args.points)
+    with tempfile.TemporaryDirectory() as directory:
+        checkpoint_label = args.checkpoint
+        if args.checkpoint == "random":
+            args.checkpoint = str(fresh_checkpoint(Path(directory)))
+            checkpoint_label = f"random (freshly initialised, default size, untrained; saved in {args.checkpoint})"
+        if args.profile:
+            print_profiles(args, observation, args.checkpoint, checkpoint_label)
+        else:
+            _benchmark(args, observation, checkpoint_label)
+
+
+def _benchmark(args, observation: dict, checkpoint_label: str) -> None:
     print(f"torch threads: {torch.get_num_threads()}, 1-min load average {os.getloadavg()[0]:.2f}, batch 1, "
           f"{args.points} points, network: random, default size")
     means = {}
@@ -190,7 +410,7 @@ def main(argv: list[str] | None = None) -> None:
     for method in ("CAPE (paper)", "CAPE"):
         print(f"mean refinement {method} / MPD+Refine: {means[method] / means['MPD+Refine']:5.3f} (target <= 0.25)")
     if args.checkpoint:
-        print(f"checkpoint {args.checkpoint}, real episodes of {args.task}:")
+        print(f"checkpoint {checkpoint_label}, real episodes of {args.task}:")
         task_means = {}
         for method in ("CAPE (paper)", "CAPE", "MPD+Refine"):
             first, refinements = measure_task(args.checkpoint, method, args.task, args.task_episodes)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -63,7 +64,7 @@ def sphere_centres(poses: Tensor, offsets: Tensor) -> Tensor:
     if offsets.shape[0] == 1 and not offsets.any():
         return positions  # the paper's sphere at the TCP: no rotation needed
     rotations = rot6d_to_matrix_torch(poses[..., 3:9])
-    return positions + torch.einsum("...ij,sj->...si", rotations, offsets.to(poses.dtype))
+    return positions + torch.einsum("...ij,sj->...si", rotations, offsets.to(poses))
 
 
 _BOUND_SLACK = 1e-6  # m, far above float32 rounding of distances under a metre (~1e-7 m)
@@ -92,11 +93,32 @@ def nearest_obstacle_distance(centres: Tensor, point_cloud: PointCloud, within: 
         nearest_index = point_cloud.nearest_index().query(centres, bound).to(points.device)
     beyond = nearest_index < 0
     nearest_point = points.gather(1, nearest_index.clamp(min=0).unsqueeze(-1).expand(-1, -1, 3))
-    nearest = torch.linalg.vector_norm(centres - nearest_point, dim=-1)
-    nearest = torch.where(beyond, torch.full_like(nearest, torch.inf), nearest)
+    nearest = torch.where(beyond, torch.inf, torch.linalg.vector_norm(centres - nearest_point, dim=-1))
+    if point_cloud.has_real_points_in_every_row():
+        return nearest
     # A point with no real point in the cloud (all masked) is infinitely far: no cost.
     empty = ~point_cloud.mask.any(dim=1, keepdim=True)
-    return torch.where(empty, torch.full_like(nearest, torch.inf), nearest)
+    return torch.where(empty, torch.inf, nearest)
+
+
+class _Placed(dict):
+    """Constant tensors of the cost (sphere offsets, radii) placed on the device and in the dtype of the poses
+    they meet: made once for each, not at every call, and their largest radius read once, not from the
+    device at every call (a host synchronisation on a GPU)."""
+
+    def like(self, name: str, tensor: Tensor, other: Tensor) -> Tensor:
+        key = (name, other.device, other.dtype)
+        if key not in self:
+            self[key] = tensor.to(device=other.device, dtype=other.dtype)
+        return self[key]
+
+    def grown(self, name: str, radii: Tensor, margin: float, like: Tensor) -> tuple[Tensor, float]:
+        """`radii` grown by `margin`, placed like `like`, and the largest of them (m, the search's bound)."""
+        key = (name, like.device, like.dtype, margin)
+        if key not in self:
+            grown = radii.to(like.dtype) + margin
+            self[key] = (grown.to(like.device), float(grown.max()))
+        return self[key]
 
 
 class ArmLinkSpheres:
@@ -111,13 +133,16 @@ class ArmLinkSpheres:
     `trust_radius` (m) from the plan it was made for: a 1 cm move of a waypoint is predicted within
     0.5 mm by the maps. Only the first `waypoints` waypoints get links: they are what the arm reaches
     before the next few re-plans, which predict again from the joint angles then (a prediction costs
-    ~90 us per waypoint of Python and MuJoCo calls).
+    ~40 us per waypoint of Python and MuJoCo calls for one plan; an `ArmModel` with `batched = True`, as
+    the Panda's, gets all the plans that need one in one call, e.g. a rung's candidates, for little more).
+    The prediction runs on the CPU (MuJoCo); its results are moved to the poses' device once per call.
     """
 
     def __init__(self, waypoints: int = 12, trust_radius: float = 0.03, arm: ArmModel | None = None):
         # Built here, not at import: the Panda's model needs MuJoCo, which only arm_links needs.
         self.predictor = arm if arm is not None else panda_arm_model()
         self.radii = torch.as_tensor(self.predictor.radii, dtype=torch.float32)
+        self.placed = _Placed()
         self.waypoints = waypoints
         self.trust_radius = trust_radius
 
@@ -139,12 +164,22 @@ class ArmLinkSpheres:
                                           positions.new_zeros(*positions.shape[:2], spheres, 3, 3))
         anchor, centres, maps = point_cloud.arm_paths[key]
         stale = torch.linalg.vector_norm(positions.detach() - anchor, dim=-1).amax(dim=1) > self.trust_radius
-        for row in stale.nonzero().flatten().tolist():
-            work.count("arm_predictions", poses.shape[1])
-            path = self.predictor.predict(joints[row].cpu().double().numpy(), poses[row].detach().cpu().double().numpy())
-            anchor[row] = positions[row].detach()
-            centres[row] = torch.as_tensor(path.centres, dtype=poses.dtype)
-            maps[row] = torch.as_tensor(path.position_maps, dtype=poses.dtype)
+        # The cost's one host synchronisation: which plans to predict again (on the CPU: MuJoCo's kinematics).
+        rows = stale.nonzero().flatten().tolist()
+        if rows:
+            work.count("arm_predictions", len(rows) * poses.shape[1])
+            now = joints[rows].detach().cpu().double().numpy()
+            plans = poses[rows].detach().cpu().double().numpy()
+            if getattr(self.predictor, "batched", False):  # all the stale plans in one walk
+                path = self.predictor.predict(now, plans)
+                predicted = path.centres, path.position_maps
+            else:
+                paths = [self.predictor.predict(q, plan) for q, plan in zip(now, plans, strict=True)]
+                predicted = np.stack([p.centres for p in paths]), np.stack([p.position_maps for p in paths])
+            index = torch.tensor(rows, device=poses.device)
+            anchor[index] = positions[index].detach()
+            centres[index] = torch.as_tensor(predicted[0], dtype=poses.dtype).to(poses.device)
+            maps[index] = torch.as_tensor(predicted[1], dtype=poses.dtype).to(poses.device)
         return centres + torch.einsum("bnsij,bnj->bnsi", maps, positions - anchor)
 
 
@@ -178,6 +213,8 @@ class SphereCollisionCost:
         arm_margin: float = 0.015,
     ):
         self.offsets, self.radii = end_effector_spheres(geometry, sphere_radius)
+        self.placed = _Placed()
+        self._at_tcp = self.offsets.shape[0] == 1 and not self.offsets.any()  # the paper's sphere
         if (geometry != "sphere" or arm_links) and poses_in_world is None:
             raise ValueError(f"poses_in_world: expected a callable for geometry {geometry!r} or arm_links, got None")
         self.arm = ArmLinkSpheres() if arm_links else None
@@ -199,17 +236,17 @@ class SphereCollisionCost:
             cost = torch.relu(self.clearance - distance).sum(dim=-1)
         else:
             cost = self.penetration(poses, point_cloud, self.safety_margin).sum(dim=(1, 2))
-        if self.arm is None or not point_cloud.mask.any():
+        if self.arm is None or not point_cloud.has_real_points():
             return cost
         return cost + self.arm_penetration(poses, point_cloud, self.arm_margin).sum(dim=(1, 2))
 
     def penetration(self, poses: Tensor, point_cloud: PointCloud, margin: float) -> Tensor:
         """(B, M, 9) world poses -> (B, M, S): how far (m) each sphere, grown by `margin`, enters the cloud."""
-        centres = sphere_centres(poses, self.offsets)
+        centres = (poses[..., :3].unsqueeze(-2) if self._at_tcp
+                   else sphere_centres(poses, self.placed.like("offsets", self.offsets, poses)))
         batch, count, spheres, _ = centres.shape
-        radii = self.radii.to(poses.dtype) + margin
-        distance = nearest_obstacle_distance(centres.reshape(batch, count * spheres, 3), point_cloud,
-                                             within=float(radii.max()))
+        radii, reach = self.placed.grown("radii", self.radii, margin, poses)
+        distance = nearest_obstacle_distance(centres.reshape(batch, count * spheres, 3), point_cloud, within=reach)
         return torch.relu(radii - distance.view(batch, count, spheres))
 
     def arm_penetration(self, plans: Tensor, point_cloud: PointCloud, margin: float,
@@ -224,6 +261,6 @@ class SphereCollisionCost:
             segments = min(segments, count - 1)
             samples = segments * points_per_segment + 1
             centres = linear_interpolate(centres[:, : segments + 1].flatten(2), samples).view(batch, samples, spheres, 3)
-        radii = self.arm.radii.to(plans.dtype) + margin
-        distance = nearest_obstacle_distance(centres.flatten(1, 2), point_cloud, within=float(radii.max()))
+        radii, reach = self.arm.placed.grown("radii", self.arm.radii, margin, plans)
+        distance = nearest_obstacle_distance(centres.flatten(1, 2), point_cloud, within=reach)
         return torch.relu(radii - distance.view(batch, -1, spheres))

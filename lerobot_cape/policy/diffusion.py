@@ -87,6 +87,9 @@ class TaskContext:
     start: Tensor  # (B, d)
     goal: Tensor  # (B, d)
     history: Tensor  # (B, H, d)
+    # What the network computed from O alone (`CapeModel.condition`: the context tokens' keys and values),
+    # once per denoising call for its steps to share; None: the network computes it at every evaluation.
+    network_context: object | None = field(default=None, repr=False, compare=False)
 
 
 @dataclass
@@ -104,11 +107,31 @@ class PointCloud:
     index: NearestPointIndex | None = field(default=None, repr=False, compare=False)
     arm_joints: Tensor | None = None  # (B, 7) rad
     arm_paths: dict = field(default_factory=dict, repr=False, compare=False)
+    # Whether any row has a real point, and every row, each read once from the mask (a host synchronisation
+    # on a GPU), not at every cost evaluation.
+    real_points: bool | None = field(default=None, repr=False, compare=False)
+    real_points_in_every_row: bool | None = field(default=None, repr=False, compare=False)
 
     def nearest_index(self) -> NearestPointIndex:
         if self.index is None:
             self.index = NearestPointIndex(self.points, self.mask)
         return self.index
+
+    def has_real_points(self) -> bool:
+        if self.real_points is None:
+            self.real_points = bool(self.mask.any())
+        return self.real_points
+
+    def has_real_points_in_every_row(self) -> bool:
+        if self.real_points_in_every_row is None:
+            self.real_points_in_every_row = bool(self.mask.any(dim=1).all())
+        return self.real_points_in_every_row
+
+    def same_points(self, points: Tensor, mask: Tensor, **kwargs) -> PointCloud:
+        """Another view of this observation's cloud (`points`, `mask`: these, copied or repeated), sharing
+        what was read from its mask (read now if not yet); `kwargs` are the other fields."""
+        return PointCloud(points, mask, real_points=self.has_real_points(),
+                          real_points_in_every_row=self.has_real_points_in_every_row(), **kwargs)
 
 
 EpsModel = Callable[[Tensor, int, TaskContext], Tensor]
@@ -136,9 +159,9 @@ def guidance_gradient(mu: Tensor, cost: GuidanceCost, point_cloud: PointCloud) -
     with torch.inference_mode(False), torch.enable_grad():
         tau = mu.detach().clone().requires_grad_(True)
         # Tensors made under inference mode cannot be saved for backward: work on copies.
-        cloud = PointCloud(points=point_cloud.points.clone(), mask=point_cloud.mask.clone(),
-                           index=point_cloud.nearest_index(), arm_joints=point_cloud.arm_joints,
-                           arm_paths=point_cloud.arm_paths)
+        cloud = point_cloud.same_points(point_cloud.points.clone(), point_cloud.mask.clone(),
+                                        index=point_cloud.nearest_index(), arm_joints=point_cloud.arm_joints,
+                                        arm_paths=point_cloud.arm_paths)
         (gradient,) = torch.autograd.grad(cost(tau, cloud).sum(), tau)
     work.count("cost_gradients")
     return gradient
@@ -158,6 +181,7 @@ def guided_denoising(
     clip_denoised: bool = True,
     gradient_preconditioner: Tensor | None = None,
     committed: Tensor | None = None,
+    condition: Callable[[TaskContext], TaskContext] | None = None,
 ) -> Tensor:
     """Algorithm 1 (Guided Denoising for Motion Planning): tau_t at noise level t -> tau_0.
 
@@ -165,12 +189,16 @@ def guided_denoising(
     `committed` (B, d, dim) clamps waypoints 1..d as the start is clamped (see `clamp_boundary`).
     `gradient_preconditioner` (d,) multiplies the gradient per pose dimension before the step (see
     `CapeConfig.guidance_space`); None takes the gradient w.r.t. the normalised trajectory as it is.
+    `condition` (O -> O with its `network_context`) does once per call the network's work that depends on O
+    alone (`CapeModel.condition`), which eps_model then reuses at every step; None: eps_model does it all.
     """
     goal = context.goal if clamp_goal else None
+    with torch.no_grad():
+        network_context = condition(context) if condition is not None else context
     tau = clamp_boundary(tau_t, context.start, goal, committed)  # Algorithm 2, line 4, for any starting level
     for step in range(t, 0, -1):
         with torch.no_grad():
-            epsilon = eps_model(tau, step, context)
+            epsilon = eps_model(tau, step, network_context)
         work.count("network_calls")
         work.count("network_rows", tau.shape[0])
         mu = schedule.posterior_mean(tau, step, epsilon, clip_denoised)  # line 2, the Background equation

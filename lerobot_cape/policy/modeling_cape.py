@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import numbers
 from collections import deque
@@ -525,18 +526,26 @@ class CapeModel(nn.Module):
         return self.unnormalize(tau)[..., :3]
 
     def eps(self, tau: Tensor, t: int | Tensor, context: TaskContext) -> Tensor:
-        """epsilon_theta(tau_t | t, O)."""
+        """epsilon_theta(tau_t | t, O), from O's `network_context` where `condition` computed it."""
         if isinstance(t, int):
             t = torch.full((tau.shape[0],), t, device=tau.device, dtype=torch.long)
+        if context.network_context is not None:
+            return self.unet(tau, t, context.network_context)
+        return self.unet(tau, t, self.context_encoder(context.start, context.goal, context.history))
+
+    def condition(self, context: TaskContext) -> TaskContext:
+        """O with its `network_context`: O's tokens and every cross-attention's keys and values, which
+        depend on neither tau_t nor t, computed once for a denoising call's steps (the same values `eps`
+        computes at every evaluation without it, so the plans are bit for bit the same)."""
         tokens = self.context_encoder(context.start, context.goal, context.history)
-        return self.unet(tau, t, tokens)
+        return dataclasses.replace(context, network_context=self.unet.condition(tokens))
 
     def denoiser(self) -> GuidedDenoiser:
         c = self.config
         return GuidedDenoiser(
             eps_model=self.eps, cost=self.collision_cost, schedule=self.schedule, chi=c.chi,
             guidance_scale=c.guidance_scale, clip_denoised=c.clip_denoised,
-            gradient_preconditioner=self.gradient_preconditioner(),
+            gradient_preconditioner=self.gradient_preconditioner(), condition=self.condition,
         )
 
     def gradient_preconditioner(self) -> Tensor | None:

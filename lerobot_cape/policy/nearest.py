@@ -27,19 +27,24 @@ class NearestPointIndex:
         self._points, self._mask = points, mask.bool()
         self._trees: list[tuple[cKDTree, np.ndarray] | None] = [None] * points.shape[0]
         self._rows = np.arange(points.shape[0])  # query row b is answered by cloud row _rows[b]
+        self._groups: list[tuple[int, np.ndarray]] | None = None  # (cloud row, the query rows it answers)
+        self._device_rows: Tensor | None = None  # _rows on the cloud's device (other devices)
 
     def repeated(self, k: int) -> NearestPointIndex:
         """The index of the cloud with each row repeated k times (rows b*k .. b*k+k-1), sharing its trees."""
         other = object.__new__(NearestPointIndex)
         other._points, other._mask, other._trees = self._points, self._mask, self._trees
         other._rows = np.repeat(self._rows, k)
+        other._groups = other._device_rows = None
         return other
 
     def _tree(self, row: int) -> tuple[cKDTree, np.ndarray] | None:
         if self._trees[row] is None:
             real = np.flatnonzero(self._mask[row].cpu().numpy())
             if len(real):
-                self._trees[row] = (cKDTree(self._points[row].cpu().numpy()[real].astype(np.float64)), real)
+                # The tree's "none within the bound" answer, len(real), maps to -1.
+                self._trees[row] = (cKDTree(self._points[row].cpu().numpy()[real].astype(np.float64)),
+                                    np.append(real, -1))
         return self._trees[row]
 
     def query(self, centres: Tensor, within: float | None = None) -> Tensor:
@@ -51,8 +56,10 @@ class NearestPointIndex:
         if len(self._rows) != centres.shape[0]:
             raise ValueError(f"centres: expected {len(self._rows)} rows (one per cloud row), got {centres.shape[0]}")
         if self._points.device.type != "cpu":
-            points = self._points[torch.as_tensor(self._rows, device=self._points.device)].to(centres.dtype)
-            mask = self._mask[torch.as_tensor(self._rows, device=self._points.device)]
+            if self._device_rows is None:
+                self._device_rows = torch.as_tensor(self._rows, device=self._points.device)
+            points = self._points[self._device_rows].to(centres.dtype)
+            mask = self._mask[self._device_rows]
             far = torch.where(mask.unsqueeze(-1), points, torch.full_like(points, _FAR))
             distance, nearest = torch.cdist(centres.detach(), far).min(dim=-1)
             return nearest if within is None else torch.where(distance < within, nearest, -1)
@@ -62,11 +69,17 @@ class NearestPointIndex:
         finite = np.isfinite(queries).all(axis=-1)
         nearest = np.zeros(centres.shape[:2], dtype=np.int64)
         bound = np.inf if within is None else within
-        for b, row in enumerate(self._rows):
-            tree = self._tree(int(row))
+        if self._groups is None:
+            self._groups = [(int(row), np.flatnonzero(self._rows == row)) for row in np.unique(self._rows)]
+        for row, rows in self._groups:
+            tree = self._tree(row)
             if tree is None:
                 continue
-            # cKDTree answers "none closer than the bound" with index len(points): kept as -1 here.
-            found = tree[0].query(queries[b, finite[b]], k=1, distance_upper_bound=bound)[1]
-            nearest[b, finite[b]] = np.append(tree[1], -1)[found]
+            # One search for all the rows a tree answers (a rung's candidates repeat the cloud): each query
+            # point is searched on its own, so the answers are those of one row at a time. cKDTree answers
+            # "none closer than the bound" with index len(points): kept as -1 here.
+            ok = finite[rows]
+            found = nearest[rows]
+            found[ok] = tree[1][tree[0].query(queries[rows][ok], k=1, distance_upper_bound=bound)[1]]
+            nearest[rows] = found
         return torch.from_numpy(nearest)

@@ -48,6 +48,8 @@ class GuidedDenoiser:
     guidance_scale: float
     clip_denoised: bool
     gradient_preconditioner: Tensor | None = None
+    # O -> O with the network's work on O alone done, once per call (see `guided_denoising`).
+    condition: Callable[[TaskContext], TaskContext] | None = None
 
     def __call__(
         self,
@@ -61,7 +63,7 @@ class GuidedDenoiser:
         return guided_denoising(
             tau_t, t, self.chi, context, self.eps_model, point_cloud, self.cost, self.guidance_scale,
             self.schedule, clamp_goal=clamp_goal, clip_denoised=self.clip_denoised,
-            gradient_preconditioner=self.gradient_preconditioner, committed=committed,
+            gradient_preconditioner=self.gradient_preconditioner, committed=committed, condition=self.condition,
         )
 
 
@@ -200,9 +202,10 @@ def executed_before(chunk: Tensor, rows: Tensor) -> int | None:
 def repeat_cloud(point_cloud: PointCloud, k: int) -> PointCloud:
     """Each environment's cloud repeated k times (rows b*k .. b*k+k-1)."""
     joints = point_cloud.arm_joints
-    return PointCloud(point_cloud.points.repeat_interleave(k, dim=0), point_cloud.mask.repeat_interleave(k, dim=0),
-                      index=point_cloud.nearest_index().repeated(k),
-                      arm_joints=None if joints is None else joints.repeat_interleave(k, dim=0))
+    return point_cloud.same_points(point_cloud.points.repeat_interleave(k, dim=0),
+                                   point_cloud.mask.repeat_interleave(k, dim=0),
+                                   index=point_cloud.nearest_index().repeated(k),
+                                   arm_joints=None if joints is None else joints.repeat_interleave(k, dim=0))
 
 
 def repeat_candidates(context: TaskContext, point_cloud: PointCloud, k: int) -> tuple[TaskContext, PointCloud]:

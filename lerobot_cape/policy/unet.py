@@ -64,17 +64,22 @@ class ContextCrossAttention(nn.Module):
         self.to_key_value = nn.Linear(context_dim, 2 * channels)
         self.to_out = nn.Linear(channels, channels)
 
-    def forward(self, x: Tensor, context_tokens: Tensor) -> Tensor:
-        batch, channels, length = x.shape
-        query = self.to_query(self.norm(x.transpose(1, 2)))
+    def keys_values(self, context_tokens: Tensor) -> tuple[Tensor, Tensor]:
+        """The context's keys and values, (B, heads, H+2, channels / heads) each: they depend on neither
+        the trajectory nor the step, so one denoising call computes them once (`TemporalUNet.condition`)."""
+        batch, channels = context_tokens.shape[0], self.to_out.out_features
         key, value = self.to_key_value(context_tokens).chunk(2, dim=-1)
-        query, key, value = (
-            tensor.view(batch, -1, self.heads, channels // self.heads).transpose(1, 2)
-            for tensor in (query, key, value)
-        )
-        attended = F.scaled_dot_product_attention(query, key, value)
+        return tuple(self._heads(tensor, batch, channels) for tensor in (key, value))
+
+    def forward(self, x: Tensor, keys_values: tuple[Tensor, Tensor]) -> Tensor:
+        batch, channels, length = x.shape
+        query = self._heads(self.to_query(self.norm(x.transpose(1, 2))), batch, channels)
+        attended = F.scaled_dot_product_attention(query, *keys_values)
         attended = self.to_out(attended.transpose(1, 2).reshape(batch, length, channels))
         return x + attended.transpose(1, 2)
+
+    def _heads(self, tensor: Tensor, batch: int, channels: int) -> Tensor:
+        return tensor.view(batch, -1, self.heads, channels // self.heads).transpose(1, 2)
 
 
 class ContextEncoder(nn.Module):
@@ -90,6 +95,10 @@ class ContextEncoder(nn.Module):
     def forward(self, start: Tensor, goal: Tensor, history: Tensor) -> Tensor:
         poses = torch.cat([start.unsqueeze(1), goal.unsqueeze(1), history], dim=1)
         return self.pose_projection(poses) + self.slot_embedding
+
+
+# One (key, value) pair per cross-attention layer, down, mid then up (`TemporalUNet.condition`).
+ContextKeysValues = list[tuple[Tensor, Tensor]]
 
 
 class TemporalUNet(nn.Module):
@@ -141,18 +150,28 @@ class TemporalUNet(nn.Module):
             nn.Conv1d(dims[0], pose_dim, 1),
         )
 
-    def forward(self, tau: Tensor, t: Tensor, context_tokens: Tensor) -> Tensor:
+    def forward(self, tau: Tensor, t: Tensor, context: Tensor | ContextKeysValues) -> Tensor:
+        """`context`: the context tokens (B, H+2, c), or their keys and values from `condition`, which one
+        denoising call computes once for all its steps (they depend on neither tau_t nor t)."""
+        keys_values = self.condition(context) if isinstance(context, Tensor) else context
         step = self.step_embedding(t)
         x = self.input_projection(tau.transpose(1, 2))
+        layers = iter(keys_values)
         skips = []
         for block, attention, downsample in self.down:
-            x = attention(block(x, step), context_tokens)
+            x = attention(block(x, step), next(layers))
             skips.append(x)
             x = downsample(x)
-        x = self.mid_attention(self.mid_block(x, step), context_tokens)
+        x = self.mid_attention(self.mid_block(x, step), next(layers))
         for block, attention, upsample in self.up:
-            x = attention(block(torch.cat([x, skips.pop()], dim=1), step), context_tokens)
+            x = attention(block(torch.cat([x, skips.pop()], dim=1), step), next(layers))
             x = upsample(x)
         final_block, projection = self.output
         x = projection(final_block(torch.cat([x, skips.pop()], dim=1), step))
         return x.transpose(1, 2)
+
+    def condition(self, context_tokens: Tensor) -> ContextKeysValues:
+        """Every cross-attention's keys and values of the context tokens, in the order `forward` uses them."""
+        attentions = [attention for _, attention, _ in self.down]
+        attentions += [self.mid_attention] + [attention for _, attention, _ in self.up]
+        return [attention.keys_values(context_tokens) for attention in attentions]
