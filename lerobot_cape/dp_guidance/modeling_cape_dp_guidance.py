@@ -23,6 +23,7 @@ from torch import Tensor
 
 from lerobot_cape.constants import ACTION, OBS_POINT_CLOUD, OBS_POINT_CLOUD_MASK
 from lerobot_cape.dp_guidance.configuration_cape_dp_guidance import CapeDPGuidanceConfig
+from lerobot_cape.policy import work
 from lerobot_cape.policy.collision_cost import SphereCollisionCost
 from lerobot_cape.policy.diffusion import PointCloud, guidance_gradient
 
@@ -118,6 +119,9 @@ class GuidedDiffusionModel(DiffusionModel):
         )
         self.point_cloud: PointCloud | None = None
         self.last_sample: Tensor | None = None
+        # Counted work (`policy.work`), for the real-time evaluation's modelled latency; the guidance's cost
+        # evaluations count themselves (`guidance_gradient`). A hook leaves the state dict as it is.
+        self.unet.register_forward_hook(_count_network_pass)
 
     def set_action_stats(self, action_min, action_max) -> None:
         self.action_min.copy_(torch.as_tensor(action_min, dtype=torch.float32).flatten())
@@ -168,6 +172,11 @@ class GuidedDiffusionModel(DiffusionModel):
             preconditioner[:3] = (2.0 / self._span()[:3]) ** 2
             gradient = gradient * preconditioner
         return sample - self.config.guidance_scale * gradient
+
+
+def _count_network_pass(_module, inputs, _output) -> None:
+    work.count("dp_network_calls")
+    work.count("dp_network_rows", inputs[0].shape[0])
 
 
 class _GuidedScheduler:

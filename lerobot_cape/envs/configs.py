@@ -45,6 +45,10 @@ class PandaClutterEnvConfig(EnvConfig):
         there, the SR / CR / NCR that eval_info.json cannot carry (`metrics.RecordEpisodeMetrics`,
         which wraps every sub-env). Users set this for benchmarks.
     render_height / render_width: size of `render()` frames (videos).
+    latency_mode / latency_periods / latency_calibration: `lerobot-eval` charges planning time as the arm's
+        motion (`lerobot_cape.evaluation.realtime`, cape-reproduce's `latency` field): "fixed" (with
+        latency_periods, control periods), "modelled" (with latency_calibration, a cape-calibrate-latency
+        file) or "measured"; unset: LeRobot's synchronous rollout. Needs eval.batch_size=1.
     layout_split: "eval" (the benchmark's layouts) or "validation" (other layouts of the same
         scenes, for choosing settings without looking at the benchmark). Unset: $CAPE_LAYOUT_SPLIT,
         else "eval"; a value given here wins over the variable, and the resolved split is kept here.
@@ -73,6 +77,9 @@ class PandaClutterEnvConfig(EnvConfig):
     front_camera_height: int = 240
     front_camera_width: int = 320
     voxel_max_age: float | None = None
+    latency_mode: str | None = None
+    latency_periods: float | None = None
+    latency_calibration: str | None = None
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(
         default_factory=lambda: {
@@ -87,6 +94,7 @@ class PandaClutterEnvConfig(EnvConfig):
 
     def __post_init__(self):
         self.scene, self.regime = parse_task(self.task)
+        self.latency_settings()  # a bad latency setting fails here, naming its field
         self.layout_split = layout_split(self.layout_split)
         if not isinstance(self.front_camera, bool):
             raise ValueError(f"front_camera: expected true or false, got {self.front_camera!r}")
@@ -119,6 +127,19 @@ class PandaClutterEnvConfig(EnvConfig):
             ENV_JOINTS: PolicyFeature(type=FeatureType.ENV, shape=(7,)),
         }
 
+    def latency_settings(self):
+        """The `realtime.LatencySettings` these fields ask for, None for the synchronous rollout."""
+        if self.latency_mode is None:
+            for name in ("latency_periods", "latency_calibration"):
+                if getattr(self, name) is not None:
+                    raise ValueError(f"{name}: expected none without latency_mode, got {getattr(self, name)!r}")
+            return None
+        # Imported only when asked for: it imports the MuJoCo env, which registering this config must not.
+        from lerobot_cape.evaluation.realtime import LatencySettings
+
+        config = {"mode": self.latency_mode, "periods": self.latency_periods, "calibration": self.latency_calibration}
+        return LatencySettings.from_config({k: v for k, v in config.items() if v is not None})
+
     @property
     def package_name(self) -> str:
         return "lerobot_cape.envs"
@@ -143,7 +164,7 @@ class PandaClutterEnvConfig(EnvConfig):
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        """LeRobot's default, with three changes.
+        """LeRobot's default, with these changes.
 
         - `gym.make(id, max_episode_steps=...)` would hand the horizon to a TimeLimit wrapper; the
           env needs it itself (its truncating step reports the outcome "not_completed"), so it
@@ -153,10 +174,16 @@ class PandaClutterEnvConfig(EnvConfig):
         - Outside that, LeRobot's FreezeAfterEpisodeEnd: the vector env's autoreset would otherwise
           start unseeded extra episodes after a sub-env finishes, costing simulation and adding
           records.
+        - With `latency_mode` set (one env only), the vector env is marked for the latency-charged rollout
+          (`realtime.install_lerobot_eval_latency`), which `lerobot-eval`'s `eval_policy` then runs.
         """
         # Imported here: the metrics wrapper imports the MuJoCo env, which registering this config must not.
         from lerobot_cape.envs.metrics import RecordEpisodeMetrics
 
+        latency = self.latency_settings()
+        if latency is not None and n_envs != 1:
+            raise ValueError(f"eval.batch_size: expected 1 with env.latency_mode (the executor runs one episode at "
+                             f"a time), got {n_envs}")
         if self.gym_id not in gym.registry:
             importlib.import_module(self.package_name)
         spec = copy.deepcopy(gym.spec(self.gym_id))
@@ -173,4 +200,8 @@ class PandaClutterEnvConfig(EnvConfig):
             )
         else:
             vec = gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        if latency is not None:
+            from lerobot_cape.evaluation.realtime import install_lerobot_eval_latency
+
+            install_lerobot_eval_latency(vec, latency)
         return {self.type: {0: vec}}

@@ -1,16 +1,20 @@
 """cape-calibrate-latency: what a unit of planning work costs on this machine, for the `modelled` latency.
 
     cape-calibrate-latency --policy-path results/train/checkpoints/last/pretrained_model \\
-        --out latency_calibration.json
+        --dp-policy-path results/dp_guidance --out latency_calibration.json
 
 Runs real-time episodes (`evaluation.realtime`, each planner call's latency its wall time) of the given
 rows on one task, one torch thread as the evaluation jobs run, and records every call's work
-(`policy.work`: network passes, cost gradients, nearest-obstacle searches, ...) with its wall time. The
-seconds per unit of work are fitted by non-negative least squares on the relative error, and the
-command prints how closely the fitted model reproduces the measured times: on the calls it was fitted
-on, and on every other call fitted without them. The file it writes is what `"latency": {"mode":
-"modelled", "calibration": "<file>"}` in cape-reproduce's config reads; the results record its content.
-The process's first call (lazy set-up) is left out, as LeRobot's latency tracker leaves out warm-up.
+(`policy.work`: network passes, cost gradients, nearest-obstacle searches, OMPL validity checks, ...)
+with its wall time. The seconds per unit of work are fitted by non-negative least squares on the
+relative error, one call overhead per kind of planner (`realtime.CALL_OVERHEADS`), and the command
+prints how closely the fitted model reproduces the measured times: on the calls it was fitted on, on
+every other call fitted without them, and per row. The file holds the unit costs of the kinds of
+planner it timed (`realtime.ROW_UNIT_COSTS`: the cape rows, the DP rows with `--dp-policy-path`, the
+OMPL rows); a row of another kind is refused under it. It is what `"latency": {"mode": "modelled",
+"calibration": "<file>"}` in cape-reproduce's config reads; the results record its content. The
+process's first call of each kind (lazy set-up) is left out, as LeRobot's latency tracker leaves out
+warm-up.
 """
 
 from __future__ import annotations
@@ -27,61 +31,89 @@ from scipy.optimize import nnls
 
 from lerobot_cape.evaluation.realtime import (
     CALIBRATION_VERSION,
-    UNIT_COSTS,
+    CALL_OVERHEADS,
+    ROW_UNIT_COSTS,
     LatencyModel,
     LatencySettings,
     PlannerCall,
     RealTimeExecutor,
 )
-from lerobot_cape.policy import work
 
-DEFAULT_METHODS = ("CAPE", "MPD+Refine", "CAPE (paper)")
+DEFAULT_METHODS = ("CAPE", "MPD+Refine", "CAPE (paper)", "OMPL (true geometry)", "OMPL (observed cloud)")
+DP_METHODS = ("DP", "DP+Guidance")  # timed when --dp-policy-path gives their checkpoint
 
 
 def measure_calls(policy_path: str | Path, methods, task: str, episodes: int,
-                  env_kwargs: dict | None = None) -> list[tuple[str, PlannerCall]]:
-    """(row, call) for every planner call of `episodes` real-time episodes of each row, latency = wall time."""
+                  env_kwargs: dict | None = None,
+                  dp_policy_path: str | Path | None = None) -> list[tuple[str, PlannerCall]]:
+    """(row, call) for every planner call of `episodes` real-time episodes of each row, latency = wall time;
+    the DP rows run on `dp_policy_path` (a `cape_dp_guidance` checkpoint), the rest on `policy_path`."""
     from lerobot.envs.factory import make_env, make_env_config, make_env_pre_post_processors
 
     from lerobot_cape.evaluation.methods import METHODS, method_settings
     from lerobot_cape.evaluation.reproduce import spread_episodes
-    from lerobot_cape.evaluation.runner import ENV_TYPE, load_policy
+    from lerobot_cape.evaluation.runner import ENV_TYPE, _EpisodeObserver, load_policy
 
     torch.set_num_threads(1)  # as the evaluation jobs run
     executor = RealTimeExecutor(LatencySettings.from_config({"mode": "measured"}))
     env_cfg = make_env_config(ENV_TYPE, task=task, **(env_kwargs or {}))
     env = make_env(env_cfg, n_envs=1)[ENV_TYPE][0]
-    calls = []
+    calls, warm = [], set()
     for method in methods:
         if method not in METHODS:
             raise ValueError(f"methods: expected rows of {list(METHODS)}, got {method!r}")
-        policy, preprocessor, postprocessor = load_policy(policy_path, env_cfg, method_settings(method, task))
+        if method in DP_METHODS and dp_policy_path is None:
+            raise ValueError(f"dp_policy_path: expected a cape_dp_guidance checkpoint to time {method!r}, got none")
+        path = dp_policy_path if method in DP_METHODS else policy_path
+        policy, preprocessor, postprocessor = load_policy(path, env_cfg, method_settings(method, task))
         env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
+        observer = _EpisodeObserver(policy, render=False, record_plans=False)  # the true-geometry planner's layout
         for seed in spread_episodes(episodes):
             torch.manual_seed(seed)
             episode = executor.run_episode(env, policy, env_preprocessor, env_postprocessor, preprocessor,
-                                           postprocessor, seed)
-            calls += [(method, call) for call in episode.calls]
+                                           postprocessor, seed, on_reset=observer.on_reset)
+            for call in episode.calls:
+                if call.kind in warm:
+                    calls.append((method, call))
+                warm.add(call.kind)
     env.close()
-    return calls[1:]
+    return calls
 
 
-def _features(calls: list[PlannerCall]) -> np.ndarray:
-    return np.array([[1.0, *(call.work[item] for item in work.WORK_ITEMS)] for call in calls])
+def _columns(calls: list[PlannerCall]) -> list[str]:
+    """The unit costs the calls can fit: every unit cost of each kind of planner among them."""
+    kinds = dict.fromkeys(call.kind for call in calls)
+    return list(dict.fromkeys(item for kind in kinds for item in ROW_UNIT_COSTS[kind]))
 
 
-def fit_unit_costs(calls: list[PlannerCall]) -> dict[str, float]:
-    """Seconds per unit (`realtime.UNIT_COSTS`) minimising the calls' squared relative error, all >= 0."""
+def _features(calls: list[PlannerCall], columns: list[str]) -> np.ndarray:
+    return np.array([[float(item == CALL_OVERHEADS[call.kind]) if item in CALL_OVERHEADS.values()
+                      else call.work.get(item, 0) for item in columns] for call in calls])
+
+
+def fit_unit_costs(calls: list[PlannerCall], exercised_only: bool = False) -> dict[str, float]:
+    """Seconds per unit (`realtime.ROW_UNIT_COSTS` of the calls' kinds) minimising the calls' squared relative
+    error, all >= 0. A unit no call counted fits as 0 (`unexercised` names them), or is left out if
+    `exercised_only`."""
     if not calls:
         raise ValueError("calls: expected at least one measured planner call, got none")
-    features, wall = _features(calls), np.array([call.latency_s for call in calls])
+    columns = _columns(calls)
+    if exercised_only:
+        columns = [item for item in columns if item not in unexercised(calls)]
+    features, wall = _features(calls, columns), np.array([call.latency_s for call in calls])
     costs, _ = nnls(features / wall[:, None], np.ones(len(calls)))
-    return dict(zip(UNIT_COSTS, (float(c) for c in costs), strict=True))
+    return dict(zip(columns, (float(c) for c in costs), strict=True))
+
+
+def unexercised(calls: list[PlannerCall]) -> list[str]:
+    """The work items of the calls' kinds that none of them counted (their unit costs are not measured)."""
+    overheads = set(CALL_OVERHEADS.values())
+    return [item for item in _columns(calls) if item not in overheads and not any(c.work.get(item) for c in calls)]
 
 
 def agreement(model: LatencyModel, calls: list[PlannerCall]) -> dict[str, float]:
     """How closely `model` reproduces the calls' wall times: |modelled / measured - 1| quantiles, the totals' ratio."""
-    modelled = np.array([model.seconds(call.work) for call in calls])
+    modelled = np.array([model.seconds(call.work, call.kind) for call in calls])
     measured = np.array([call.latency_s for call in calls])
     relative = np.abs(modelled / measured - 1.0)
     return {"calls": len(calls), "median_relative_error": float(np.median(relative)),
@@ -95,19 +127,20 @@ def calibrate(calls: list[tuple[str, PlannerCall]]) -> dict:
     planner_calls = [call for _, call in calls]
     unit_costs = fit_unit_costs(planner_calls)
     model = LatencyModel(unit_costs)
-    held_out = LatencyModel(fit_unit_costs(planner_calls[0::2]))
+    # Fitted on every other call; a unit cost those calls never exercise falls back to the full fit's.
+    held_out = LatencyModel({**unit_costs, **fit_unit_costs(planner_calls[0::2], exercised_only=True)})
     per_row = {}
     for method in dict.fromkeys(method for method, _ in calls):
         row = [call for m, call in calls if m == method]
         per_row[method] = {"calls": len(row),
                            "measured_mean_s": float(np.mean([c.latency_s for c in row])),
-                           "modelled_mean_s": float(np.mean([model.seconds(c.work) for c in row]))}
+                           "modelled_mean_s": float(np.mean([model.seconds(c.work, c.kind) for c in row]))}
     return {
         "version": CALIBRATION_VERSION,
         "unit_costs": unit_costs,
         "fit": {"in_sample": agreement(model, planner_calls),
                 "held_out": agreement(held_out, planner_calls[1::2]) if len(planner_calls) > 1 else None,
-                "rows": per_row},
+                "rows": per_row, "unexercised": unexercised(planner_calls)},
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.platform()}",
         "torch_threads": torch.get_num_threads(),
         "torch": torch.__version__,
@@ -126,14 +159,20 @@ def report(calibration: dict) -> str:
                          f"total modelled/measured {a['total_ratio']:.3f}")
     lines += [f"  {method}: {row['calls']} calls, mean measured {1e3 * row['measured_mean_s']:.1f} ms, "
               f"modelled {1e3 * row['modelled_mean_s']:.1f} ms" for method, row in fit["rows"].items()]
+    if fit.get("unexercised"):
+        lines.append(f"warning: no timed call counted {fit['unexercised']}; their unit costs are 0 here (time a "
+                     f"row that does)")
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy-path", type=Path, required=True, help="a cape checkpoint")
-    parser.add_argument("--methods", default=",".join(DEFAULT_METHODS),
-                        help=f"comma-separated rows to time (default: {','.join(DEFAULT_METHODS)})")
+    parser.add_argument("--dp-policy-path", type=Path, default=None,
+                        help="a cape_dp_guidance checkpoint: the DP rows are timed too (by default)")
+    parser.add_argument("--methods", default=None,
+                        help=f"comma-separated rows to time (default: {','.join(DEFAULT_METHODS)}, and "
+                             f"{','.join(DP_METHODS)} with --dp-policy-path)")
     parser.add_argument("--task", default="medium_full")
     parser.add_argument("--episodes", type=int, default=3, help="episodes per row")
     parser.add_argument("--max-episode-steps", type=int, default=None)
@@ -143,9 +182,13 @@ def main(argv: list[str] | None = None) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     env_kwargs = {name: value for name, value in (("max_episode_steps", args.max_episode_steps),
                                                   ("point_cloud_size", args.point_cloud_size)) if value is not None}
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    calls = measure_calls(args.policy_path, methods, args.task, args.episodes, env_kwargs)
+    if args.methods is None:
+        methods = [*DEFAULT_METHODS, *(DP_METHODS if args.dp_policy_path is not None else ())]
+    else:
+        methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    calls = measure_calls(args.policy_path, methods, args.task, args.episodes, env_kwargs, args.dp_policy_path)
     calibration = {**calibrate(calls), "policy_path": str(args.policy_path), "task": args.task,
+                   "dp_policy_path": None if args.dp_policy_path is None else str(args.dp_policy_path),
                    "methods": methods, "episodes": args.episodes}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(calibration, indent=2))

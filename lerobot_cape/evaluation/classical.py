@@ -15,12 +15,17 @@ runner executes them through the same env, IK and joint servos:
 
 Joint paths become TCP waypoints every `waypoint_spacing` of TCP travel (the demonstrations'
 0.025 m), so the planners move at the pace the learned policies were trained on.
+
+Under latency-charged execution (`evaluation.realtime`) the executor calls `observe`, `replan_due` and
+`plan_chunk` instead of `select_action`: each plan starts where the committed prefix leaves the arm, and
+its work is counted (`policy.work`: validity checks, point distances, IK solves) for the modelled latency.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
@@ -33,6 +38,7 @@ from lerobot_cape.constants import POSE_DIM
 from lerobot_cape.envs.layouts import PLANNING_MARGIN, inflated
 from lerobot_cape.envs.mjcf import build_model
 from lerobot_cape.envs.scenes import Layout
+from lerobot_cape.policy import work
 from lerobot_cape.policy.inputs import validate_observation
 from lerobot_cape.robot.ik import solve_ik
 from lerobot_cape.robot.kinematics import PandaKinematics
@@ -121,6 +127,7 @@ class CloudValidityChecker:
         centres = self.data.geom_xpos[self._robot_geoms]
         reach = self.model.geom_rbound[self._robot_geoms] + self.clearance + _PROBE_RADIUS
         for geom, near in zip(self._robot_geoms, self._tree.query_ball_point(centres, reach), strict=True):
+            work.count("point_distances", len(near))
             for index in near:
                 self.data.geom_xpos[self._probe] = self.points[index]
                 distance = mujoco.mj_geomDistance(self.model, self.data, int(geom), self._probe,
@@ -130,6 +137,7 @@ class CloudValidityChecker:
         return True
 
     def is_valid(self, q: np.ndarray) -> bool:
+        work.count("cloud_checks")
         return self.kinematics.is_valid(q) and self.cloud_clear()
 
 
@@ -155,8 +163,12 @@ def true_geometry_waypoints(layout: Layout, q_start: np.ndarray, seed: int,
     or None when no path was found within the budget."""
     config = config or ClassicalPlannerConfig(planner=TRUE_GEOMETRY)
     checker = PandaKinematics(build_model(inflated(layout, config.clearance)))
-    planner = JointSpacePlanner(checker.is_valid, planner="RRTConnect",
-                                max_validity_checks=config.max_validity_checks)
+
+    def is_valid(q: np.ndarray) -> bool:
+        work.count("geometry_checks")
+        return checker.is_valid(q)
+
+    planner = JointSpacePlanner(is_valid, planner="RRTConnect", max_validity_checks=config.max_validity_checks)
     path = planner.plan(np.asarray(q_start), np.asarray(layout.goal_qpos), seed=seed)
     return None if path is None else tcp_waypoints(checker, path, config.waypoint_spacing)[0]
 
@@ -176,12 +188,40 @@ class _WaypointPolicy(nn.Module):
         self.config = config
         self.first_plan_wall_times: list[float] = []
         self.refinement_wall_times: list[float] = []  # every re-plan after the first
+        # What `plan_time_limit_s` is counted on; the latency-charged executor sets its modelled seconds.
+        self.planning_clock: Callable[[], float] = time.perf_counter
         self.reset()
 
     def reset(self) -> None:
         self._waypoints: np.ndarray | None = None
         self._next = 0
         self._plans = 0
+        # The latency-charged executor's chunk (`plan_chunk`): targets, one per control period from the
+        # call's period, with their joint configurations.
+        self._chunk: np.ndarray | None = None
+        self._chunk_joints: np.ndarray | None = None
+
+    # The latency-charged executor's interface (`evaluation.realtime`). Each control period it shows the
+    # observation (`observe`), asks whether a plan is due given that the committed chunk's target `index`
+    # is the one the arm tracks now (`replan_due`), and, when one is, calls `plan_chunk(batch, index,
+    # delay)`: targets for this period on, the first `delay` of them what the arm executes until the plan
+    # takes effect (the committed prefix), the rest a plan from where that prefix leaves the arm.
+    def observe(self, batch: dict, index: int | None) -> None:
+        pass
+
+    def replan_due(self, index: int | None) -> bool:
+        raise NotImplementedError
+
+    def plan_chunk(self, batch: dict, index: int | None, delay: int) -> np.ndarray:
+        raise NotImplementedError
+
+    def _committed_prefix(self, index: int | None, delay: int) -> tuple[np.ndarray, np.ndarray]:
+        """(targets (delay, 9), joints (delay, 7)) the arm executes before a plan made now takes effect; a
+        chunk that runs out meanwhile holds its last target."""
+        if self._chunk is None or index is None or delay == 0:
+            return np.zeros((0, POSE_DIM)), np.zeros((0, 7))
+        rows = np.minimum(index + np.arange(delay), len(self._chunk) - 1)
+        return self._chunk[rows], self._chunk_joints[rows]
 
     def _record_plan_time(self, seconds: float) -> None:
         (self.refinement_wall_times if self._plans else self.first_plan_wall_times).append(seconds)
@@ -220,13 +260,31 @@ class OmplTrueGeometryPolicy(_WaypointPolicy):
             raise RuntimeError("select_action: OMPL (true geometry) needs set_scene(layout, initial_pose) "
                                "after reset")
         if self._plans == 0:
-            layout, pose = self._scene
-            started = time.perf_counter()
-            q_start = layout.initial_poses[pose].qpos
-            self._waypoints = true_geometry_waypoints(layout, q_start, _plan_seed(), self.config)
-            self._record_plan_time(time.perf_counter() - started)
+            self._plan_once()
         # Without a path the goal is commanded directly: what a user would do with a failed query.
         return self._emit(goal[0].double().numpy())
+
+    def _plan_once(self) -> None:
+        layout, pose = self._scene
+        started = time.perf_counter()
+        q_start = layout.initial_poses[pose].qpos
+        self._waypoints = true_geometry_waypoints(layout, q_start, _plan_seed(), self.config)
+        self._record_plan_time(time.perf_counter() - started)
+
+    def replan_due(self, index: int | None) -> bool:
+        return self._plans == 0  # it plans once, before anything is committed
+
+    def plan_chunk(self, batch: dict, index: int | None, delay: int) -> np.ndarray:
+        """The one plan, from the initial configuration, where the arm holds until it arrives."""
+        _, goal, _, _ = validate_observation(batch, POSE_DIM)
+        if self._scene is None:
+            raise RuntimeError("plan_chunk: OMPL (true geometry) needs set_scene(layout, initial_pose) after reset")
+        if self._plans:
+            raise RuntimeError("plan_chunk: OMPL (true geometry) plans once per episode, got a second call")
+        self._plan_once()
+        self._chunk = self._waypoints if self._waypoints is not None else goal.double().numpy()
+        self._chunk_joints = np.zeros((len(self._chunk), 7))  # never re-planned from: not needed
+        return self._chunk
 
 
 class OmplOraclePolicy(OmplTrueGeometryPolicy):
@@ -252,6 +310,11 @@ class OmplOraclePolicy(OmplTrueGeometryPolicy):
             self._record_plan_time(time.perf_counter() - started)
         return self._emit(goal[0].double().numpy())
 
+    def plan_chunk(self, batch: dict, index: int | None, delay: int) -> np.ndarray:
+        # Its schedule is timed against the obstacles' motion from t = 0; charged a latency it would start late.
+        raise ValueError("policy: expected a planner the latency-charged executor supports, got the OMPL oracle "
+                         "(its space-time schedule starts at t = 0); run it without latency")
+
 
 class OmplObservedCloudPolicy(_WaypointPolicy):
     """RRTConnect whose validity check sees only the received point clouds; re-plans whenever the rest of
@@ -270,6 +333,8 @@ class OmplObservedCloudPolicy(_WaypointPolicy):
         self._q_goal: np.ndarray | None = None
         self._q_expected = HOME_QPOS.copy()  # the IK seed at the first step: the Panda's ready pose
         self.checker.set_cloud(np.zeros((0, 3)))
+        self._map_changed = False
+        self._chunk_dense, self._chunk_start = np.zeros(0, dtype=int), 0
 
     def _observe_cloud(self, cloud: np.ndarray) -> bool:
         """Adds the cloud to the episode's map; whether it brought new voxels."""
@@ -282,12 +347,13 @@ class OmplObservedCloudPolicy(_WaypointPolicy):
         return True
 
     def _joints_of(self, pose: np.ndarray, seed: np.ndarray) -> np.ndarray:
+        work.count("ik_solves")
         return solve_ik(pose, seed).q
 
     def _plan(self, q_start: np.ndarray) -> np.ndarray | None:
         planner = JointSpacePlanner(self.checker.is_valid, planner="RRTConnect",
                                     max_validity_checks=self.config.max_validity_checks,
-                                    max_time_s=self.config.plan_time_limit_s)
+                                    max_time_s=self.config.plan_time_limit_s, clock=self.planning_clock)
         for clearance in (self.config.clearance, self.config.fallback_clearance):
             self.checker.clearance = clearance
             if self.checker.is_valid(q_start) and self.checker.is_valid(self._q_goal):
@@ -330,6 +396,68 @@ class OmplObservedCloudPolicy(_WaypointPolicy):
         self._q_expected = self._joint_path[self._waypoint_joints[min(self._next, len(self._waypoints) - 1)]]
         self._since_plan += 1
         return self._emit(state)
+
+    # The latency-charged executor's interface (see `_WaypointPolicy`). Each period's cloud joins the map
+    # as it arrives (a perception pipeline runs beside the planner, so it is not charged to a call); a plan
+    # is due, as in `select_action`, when there is none, when newly seen points touch the rest of the
+    # committed path, or every m targets of a plan if m is set.
+    def observe(self, batch: dict, index: int | None) -> None:
+        state, goal, cloud, mask = validate_observation(batch, POSE_DIM)
+        self._state, self._goal = state[0].double().numpy(), goal[0].double().numpy()
+        if self._observe_cloud(cloud[0][mask[0]].double().numpy()):
+            self._map_changed = True
+        if self._chunk is not None and index is not None:  # the IK seed: the target the arm was last sent to
+            self._q_expected = self._chunk_joints[min(max(index - 1, 0), len(self._chunk) - 1)]
+
+    def replan_due(self, index: int | None) -> bool:
+        if self._chunk is None or self._waypoints is None:
+            return True
+        if index >= len(self._chunk):  # at the path's end: nothing left to replace
+            return False
+        if self.config.m is not None and index - self._chunk_start >= self.config.m:
+            return True
+        if self._map_changed:
+            self._map_changed = False
+            return not path_is_valid(self._joint_path[self._chunk_dense[index]:], self.checker.is_valid)
+        return False
+
+    def plan_chunk(self, batch: dict, index: int | None, delay: int) -> np.ndarray:
+        """A plan from where the committed prefix leaves the arm (where it stands when nothing is committed
+        or the plan takes effect within this period), behind that prefix. Without a path the committed
+        chunk goes on if the rest of it stays clear, else the arm stops at the prefix's end."""
+        prefix, prefix_joints = self._committed_prefix(index, delay)
+        started = time.perf_counter()
+        q_now = self._joints_of(self._state, self._q_expected) if not len(prefix) or self._q_goal is None else None
+        if self._q_goal is None:
+            self._q_goal = self._joints_of(self._goal, q_now)
+        q_start = prefix_joints[-1] if len(prefix) else q_now
+        path = self._plan(q_start)
+        self._record_plan_time(time.perf_counter() - started)
+        self._map_changed = False
+        if path is not None:
+            self._joint_path = path
+            self._waypoints, self._waypoint_joints = tcp_waypoints(self.checker.kinematics, path,
+                                                                   self.config.waypoint_spacing)
+            self._set_chunk(np.concatenate([prefix, self._waypoints]),
+                            np.concatenate([prefix_joints, path[self._waypoint_joints]]),
+                            np.r_[np.zeros(len(prefix), dtype=int), self._waypoint_joints], start=len(prefix))
+        elif (self._chunk is not None and index is not None and self._waypoints is not None
+              and path_is_valid(self._joint_path[self._chunk_dense[min(index, len(self._chunk) - 1)]:],
+                                self.checker.is_valid)):
+            rest = slice(min(index, len(self._chunk) - 1), None)
+            self._set_chunk(self._chunk[rest], self._chunk_joints[rest], self._chunk_dense[rest], start=0)
+        else:
+            self._waypoints = None  # stop where the prefix leaves the arm; a plan is due again
+            hold = prefix[-1:] if len(prefix) else self._state[None]
+            self._joint_path = q_start[None]
+            self._set_chunk(np.concatenate([prefix, hold]), np.concatenate([prefix_joints, q_start[None]]),
+                            np.zeros(len(prefix) + 1, dtype=int), start=len(prefix))
+        return self._chunk
+
+    def _set_chunk(self, targets: np.ndarray, joints: np.ndarray, dense: np.ndarray, start: int) -> None:
+        """The chunk handed to the executor; `dense[j]`: target j's index into `_joint_path` (the rest of the
+        path from there is what new points may invalidate); `start`: where this plan's own targets begin."""
+        self._chunk, self._chunk_joints, self._chunk_dense, self._chunk_start = targets, joints, dense, start
 
 
 def load_classical_policy(overrides: dict, ignored: set[str] = frozenset()):

@@ -7,7 +7,9 @@ outcome, path length and path quality come from the env's own per-episode record
 (`envs.metrics.RecordEpisodeMetrics`); this module adds what only the evaluation knows: the method, its
 settings, the policy's plan timings and, for figures, the plans. `lerobot-eval` itself is not used
 because `eval_info.json` carries neither the per-episode collision and non-completion outcomes nor the
-per-refinement wall times.
+per-refinement wall times. A job with a `latency` runs each episode through `realtime.RealTimeExecutor`
+instead (every row: the cape rows by LeRobot's RTC call, DP and DP+Guidance and the OMPL rows through its
+adapters), with the same hooks.
 """
 
 from __future__ import annotations

@@ -17,6 +17,14 @@ WORK_ITEMS: dict[str, str] = {
     "nearest_queries": "nearest-obstacle searches (the guidance cost's and the prior-quality check's)",
     "nearest_points": "sphere centres looked up by those searches",
     "arm_predictions": "waypoints whose arm-link spheres were predicted from the joint angles",
+    # Diffusion Policy's own network (DP, DP+Guidance: `dp_guidance`), a far larger U-Net than CAPE's.
+    "dp_network_calls": "batched forward passes of Diffusion Policy's U-Net",
+    "dp_network_rows": "chunks through those passes (the sum of their batch sizes)",
+    # The OMPL rows (`evaluation.classical`).
+    "geometry_checks": "OMPL validity checks against the layout's true obstacles (MuJoCo collision)",
+    "cloud_checks": "OMPL validity checks against the received cloud (limits, self-collision, points)",
+    "point_distances": "robot-geom-to-point distances those cloud checks computed (mj_geomDistance)",
+    "ik_solves": "inverse-kinematics solves (the OMPL rows' joints from observed poses)",
 }
 
 _COUNTS: dict[str, int] = dict.fromkeys(WORK_ITEMS, 0)

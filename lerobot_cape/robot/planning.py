@@ -24,7 +24,9 @@ Choices
   rather than seconds, so the same seed gives the same path on any machine.
 - `max_time_s`: an optional wall-clock limit per query on top of the check budget, for planners
   that must answer in time during an episode (the classical baselines); a query it cuts short
-  depends on the machine's speed, one that finishes within it does not.
+  depends on the machine's speed, one that finishes within it does not. `clock` (default
+  `time.perf_counter`) is what it is counted on: the latency-charged evaluation's modelled seconds
+  make it deterministic there.
 """
 
 from __future__ import annotations
@@ -76,6 +78,7 @@ class JointSpacePlanner:
         max_validity_checks: int = 200_000,
         goal_bias: float = 0.05,
         max_time_s: float | None = None,
+        clock: Callable[[], float] = time.perf_counter,
     ):
         if planner not in PLANNERS:
             raise ValueError(f"planner: expected one of {sorted(PLANNERS)}, got {planner!r}")
@@ -90,6 +93,7 @@ class JointSpacePlanner:
         if max_time_s is not None and not max_time_s > 0:
             raise ValueError(f"max_time_s: expected a positive number of seconds or None, got {max_time_s}")
         self.max_time_s = max_time_s
+        self.clock = clock  # what `max_time_s` is counted on (the real-time evaluation's modelled seconds)
         self.space = ob.RealVectorStateSpace(7)
         bounds = ob.RealVectorBounds(7)
         for i in range(7):
@@ -125,10 +129,10 @@ class JointSpacePlanner:
         planner.setProblemDefinition(problem)
         planner.setup()
         self.validity_checks = 0
-        deadline = None if self.max_time_s is None else time.perf_counter() + self.max_time_s
+        deadline = None if self.max_time_s is None else self.clock() + self.max_time_s
         budget = ob.PlannerTerminationCondition(
             lambda: self.validity_checks > self.max_validity_checks
-            or (deadline is not None and time.perf_counter() > deadline)
+            or (deadline is not None and self.clock() > deadline)
         )
         planner.solve(budget)
         if not problem.hasExactSolution():

@@ -31,3 +31,32 @@ def tiny_cape_checkpoint(tmp_path_factory):
     for pipeline in make_cape_pre_post_processors(config, dataset_stats=stats):
         pipeline.save_pretrained(directory)
     return directory
+
+
+@pytest.fixture(scope="session")
+def tiny_dp_checkpoint(tmp_path_factory):
+    """A tiny, randomly initialised `cape_dp_guidance` checkpoint (LeRobot's DiffusionPolicy with CAPE's
+    guidance: 8/16-channel U-Net, 20 DDPM steps, chunks of 4 actions), saved with its processors as the DP
+    rows load it."""
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+    from lerobot.utils.constants import OBS_ENV_STATE
+
+    from lerobot_cape.dp_guidance.configuration_cape_dp_guidance import CapeDPGuidanceConfig
+    from lerobot_cape.dp_guidance.modeling_cape_dp_guidance import CapeDPGuidancePolicy
+    from lerobot_cape.dp_guidance.processor_cape_dp_guidance import make_cape_dp_guidance_pre_post_processors
+
+    directory = tmp_path_factory.mktemp("tiny_dp")
+    diffusion = DiffusionConfig(device="cpu", push_to_hub=False, horizon=16, n_action_steps=4, down_dims=(8, 16),
+                                diffusion_step_embed_dim=8, num_train_timesteps=20)
+    pose = PolicyFeature(type=FeatureType.STATE, shape=(POSE_DIM,))
+    diffusion.input_features = {OBS_STATE: pose, OBS_ENV_STATE: PolicyFeature(type=FeatureType.ENV, shape=(POSE_DIM,))}
+    diffusion.output_features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(POSE_DIM,))}
+    config = CapeDPGuidanceConfig.from_diffusion_config(diffusion)
+    workspace = {"min": np.r_[0.25, -0.45, 0.0, -np.ones(6)].astype(np.float32),
+                 "max": np.r_[0.75, 0.45, 0.35, np.ones(6)].astype(np.float32)}
+    stats = {ACTION: workspace, OBS_STATE: workspace, OBS_ENV_STATE: workspace}
+    torch.manual_seed(0)
+    CapeDPGuidancePolicy(config, dataset_stats=stats).save_pretrained(directory)
+    for pipeline in make_cape_dp_guidance_pre_post_processors(config, dataset_stats=stats):
+        pipeline.save_pretrained(directory)
+    return directory

@@ -29,8 +29,8 @@ def setup(tiny_cape_checkpoint):
     """`make(**overrides)` -> (env, policy, processors) as `runner.run_job` builds them."""
     made = []
 
-    def make(max_episode_steps=STEPS, **overrides):
-        env_cfg = make_env_config(ENV_TYPE, task=TASK, max_episode_steps=max_episode_steps, point_cloud_size=256)
+    def make(max_episode_steps=STEPS, task=TASK, **overrides):
+        env_cfg = make_env_config(ENV_TYPE, task=task, max_episode_steps=max_episode_steps, point_cloud_size=256)
         env = make_env(env_cfg, n_envs=1)[ENV_TYPE][0]
         made.append(env)
         policy, preprocessor, postprocessor = load_policy(tiny_cape_checkpoint, env_cfg,
@@ -127,11 +127,13 @@ def test_with_no_committed_plan_the_arm_holds_still_and_the_hold_is_counted(setu
 
 
 def test_a_plan_that_runs_out_before_the_next_leaves_its_last_target_and_counts_as_held(setup):
-    # "mpd" plans once: its 15 targets run out and the last is held until the horizon.
-    episode, _ = _run(setup(max_episode_steps=18, planner="mpd"), {"mode": "fixed", "periods": 0})
+    # "mpd" plans once: its 15 targets run out and the last is held until the horizon. (An episode whose
+    # random tiny plan collides before then shows nothing: this one, on Env2, reaches the horizon.)
+    episode, _ = _run(setup(max_episode_steps=18, task="easy_full", planner="mpd"), {"mode": "fixed", "periods": 0},
+                      seed=8)
     (call,) = episode.calls
     executed = [segments[0][1] for segments in episode.segments]
-    assert len(executed) > len(call.targets)
+    assert len(executed) > len(call.targets), episode.outcome
     assert all(np.array_equal(target, call.targets[-1]) for target in executed[len(call.targets):])
     assert episode.held_s == pytest.approx(0.1 * (len(executed) - len(call.targets)))
 
