@@ -31,6 +31,11 @@ CHECKPOINT_FIELDS: dict[type, frozenset[str]] = {
     # LeRobot's DiffusionConfig fields all come from the checkpoint; the guidance fields added on top do not.
     CapeDPGuidanceConfig: frozenset(),
 }
+# Checkpoint fields a record still spells out, because a sweep compares checkpoints that differ in them:
+# Diffusion Policy's chunk, each (horizon, n_action_steps) a training of its own (the DP sweeps of issue 24).
+RECORDED_CHECKPOINT_FIELDS: dict[type, tuple[str, ...]] = {
+    CapeDPGuidanceConfig: ("horizon", "n_obs_steps", "n_action_steps"),
+}
 
 # The paper's inference (its single end-effector sphere, one plan from noise, no prior-quality check).
 # Every inference field a row leaves out is the paper's default anyway (`runner.load_policy`); these are
@@ -92,7 +97,8 @@ def effective_settings(config: PreTrainedConfig) -> dict:
     """The inference settings a loaded policy actually runs with, as JSON values (for the records)."""
     if type(config) not in CHECKPOINT_FIELDS:
         return {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
-    settings = {name: getattr(config, name) for name in inference_fields(type(config))}
+    names = (*inference_fields(type(config)), *RECORDED_CHECKPOINT_FIELDS.get(type(config), ()))
+    settings = {name: getattr(config, name) for name in names}
     return {k: list(v) if isinstance(v, tuple) else v for k, v in settings.items()}
 
 
@@ -142,7 +148,7 @@ class Job:
     task: str
     episodes: tuple[int, ...]
     overrides: dict = field(default_factory=dict)
-    study: str = "table"  # "table", "lambda", "m_delta", "chi"
+    study: str = "table"  # "table", "lambda", "m_delta", "chi", or a validation sweep's "sweep_<name>"
     videos: int = 0  # how many of these episodes to render to mp4
     record_plans: bool = False  # keep every planned trajectory (for the 3-D figure)
     inference: dict = field(default_factory=dict)  # settings shared by every job of the run

@@ -189,6 +189,125 @@ def sweep_markdown(records: list[dict], study: str, key: str) -> str:
     return "\n".join(lines)
 
 
+SWEEP_PREFIX = "sweep_"  # a validation sweep's study (`reproduce._sweep_jobs`)
+
+
+def swept_settings(records: list[dict], grid: dict | None = None) -> list[str]:
+    """The settings a sweep varies: those its grid's axes name (an axis of objects names their keys), else,
+    without the grid, those whose value differs between its records."""
+    if grid:
+        keys = []
+        for axis, values in grid.items():
+            keys += list(values[0]) if values and isinstance(values[0], dict) else [axis]
+        return list(dict.fromkeys(keys))
+    values: dict[str, set] = defaultdict(set)
+    for r in records:
+        for k, v in r["overrides"].items():
+            values[k].add(json.dumps(v))
+    return sorted(k for k, vs in values.items() if len(vs) > 1 and k != "planner")
+
+
+def _plan_times(records: list[dict]) -> list[float]:
+    return [t for r in records for t in (*r["first_plan_s"], *r["refinement_s"])]
+
+
+def sweep_summary(records: list[dict], grid: dict | None = None) -> dict:
+    """One sweep's points and each method's best: {"settings": swept names, "tasks", "points": [...], "best"}.
+
+    A point is a method at one value of the swept settings, on every task of the sweep: SR/CR/NCR per task,
+    the mean SR over its tasks (each task counts once), and the wall time of a planning call (mean over every
+    call of its episodes) and per episode. The best point of a method has the highest mean SR; a tie goes to
+    the faster call, then to the fewer planning seconds per episode.
+    """
+    keys = swept_settings(records, grid)
+    tasks = list(dict.fromkeys(r["task"] for r in records))
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for r in records:
+        groups[(r["method"], json.dumps([r["overrides"].get(k) for k in keys]))].append(r)
+    points = []
+    for (method, values), rs in groups.items():
+        cells = {task: summarise([r for r in rs if r["task"] == task]) for task in tasks
+                 if any(r["task"] == task for r in rs)}
+        times = _plan_times(rs)
+        latencies = [s for r in rs for s in (r.get("latency_s") or [])]
+        points.append({
+            "method": method,
+            "settings": dict(zip(keys, json.loads(values), strict=True)),
+            "cells": cells,
+            "episodes": len(rs),
+            "mean_SR": float(np.mean([c["SR"] for c in cells.values()])),
+            "plan_ms_per_call": 1000.0 * float(np.mean(times)) if times else None,
+            "plan_s_per_episode": sum(times) / len(rs),
+            "latency_ms_per_call": 1000.0 * float(np.mean(latencies)) if latencies else None,
+        })
+    best = {}
+    for method in dict.fromkeys(p["method"] for p in points):
+        own = [p for p in points if p["method"] == method]
+        # A point that misses a task (a run cut short) would be judged on easier cells: only complete ones compete.
+        own = [p for p in own if len(p["cells"]) == len(tasks)] or own
+        ranked = sorted(own, key=lambda p: (-round(p["mean_SR"], 9), p["plan_ms_per_call"] or 0.0,
+                                            p["plan_s_per_episode"]))
+        chosen = ranked[0]
+        tied = [p for p in own if round(p["mean_SR"], 9) == round(chosen["mean_SR"], 9)]
+        why = f"highest mean SR over {', '.join(tasks)} ({chosen['mean_SR']:.2f})"
+        if len(tied) > 1:
+            why += f", tied with {len(tied) - 1} other point(s): the fastest planning call"
+        best[method] = {"settings": chosen["settings"], "mean_SR": chosen["mean_SR"],
+                        "plan_ms_per_call": chosen["plan_ms_per_call"], "why": why}
+    return {"settings": keys, "tasks": tasks, "points": points, "best": best}
+
+
+def sweep_summaries(records: list[dict], sweeps: dict | None = None) -> dict:
+    """{sweep name: `sweep_summary`} for every sweep with records; `sweeps`: the run's config["sweeps"]
+    (for the grids' setting names)."""
+    sweeps = sweeps or {}
+    names = list(dict.fromkeys([*sweeps, *(r["study"].removeprefix(SWEEP_PREFIX) for r in records
+                                          if r["study"].startswith(SWEEP_PREFIX))]))
+    summaries = {}
+    for name in names:
+        rs = [r for r in records if r["study"] == SWEEP_PREFIX + name]
+        if rs:
+            summaries[name] = sweep_summary(rs, sweeps.get(name, {}).get("grid"))
+    return summaries
+
+
+def _value(v) -> str:
+    return json.dumps(v)  # null (OMPL's re-plan rule without m), 0.25, [8, 16]
+
+
+def sweep_table_markdown(name: str, summary: dict) -> str:
+    """One sweep's table: a row per point, SR/CR/NCR per task, mean SR and planning time; then each
+    method's best point and why."""
+    keys, tasks = summary["settings"], summary["tasks"]
+    latency = any(p["latency_ms_per_call"] is not None for p in summary["points"])
+    header = ["method", *keys, *(f"{t} SR/CR/NCR" for t in tasks), "mean SR", "plan ms per call",
+              "plan s per episode", *(["latency ms per call"] if latency else []), "episodes"]
+    lines = [f"### Sweep `{name}`", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+
+    def ms(value):
+        return "-" if value is None else f"{value:.1f}"
+
+    for p in summary["points"]:
+        row = [p["method"], *(_value(p["settings"][k]) for k in keys), *(_cell(p["cells"].get(t)) for t in tasks),
+               f"{p['mean_SR']:.2f}", ms(p["plan_ms_per_call"]), f"{p['plan_s_per_episode']:.2f}",
+               *([ms(p["latency_ms_per_call"])] if latency else []), str(p["episodes"])]
+        lines.append("| " + " | ".join(row) + " |")
+    lines.append("")
+    for method, best in summary["best"].items():
+        setting = ", ".join(f"{k}={_value(v)}" for k, v in best["settings"].items())
+        lines.append(f"Best {method}: {setting} ({best['why']}).")
+    return "\n".join(lines)
+
+
+def sweeps_markdown(summaries: dict) -> str:
+    if not summaries:
+        return ""
+    return "\n\n".join(sweep_table_markdown(name, summary) for name, summary in summaries.items()) + (
+        "\n\nValues are SR/CR/NCR; mean SR over the sweep's tasks, each counted once; planning times are "
+        "wall times of the policy's planning calls in these runs, on this machine. The best point of a row has "
+        "the highest mean SR, a tie going to the faster call.")
+
+
 def m_delta_markdown(records: list[dict]) -> str:
     """The paper's m x delta table (SR/CR); the 'Noise' column is MPD+Refine with the same m."""
     groups = group(records, "m_delta")
@@ -330,8 +449,10 @@ def results_document(results: dict, source: str) -> str:
     the README links; regenerated, never edited by hand)."""
     run = results["run"]
     settings = run.get("settings", {})
-    seeds = sorted({seed for row in results["table_one"].values() for cell in row["cells"].values()
-                    for seed in cell["seeds"]})
+    sweeps = results.get("sweeps") or {}
+    cells = [cell for row in results["table_one"].values() for cell in row["cells"].values()]
+    cells += [cell for sweep in sweeps.values() for point in sweep["points"] for cell in point["cells"].values()]
+    seeds = sorted({seed for cell in cells for seed in cell["seeds"]})
     facts = [
         f"- Command: `{run.get('command', '?')}` (config `{run.get('config', '?')}`), "
         f"{run.get('layout_split', '?')} layouts, commit {run.get('commit') or 'not recorded'}.",
@@ -344,16 +465,20 @@ def results_document(results: dict, source: str) -> str:
     return "\n".join([
         "# Results of one run of the main job", "",
         f"Generated by `cape-report {source}` from that run's results.json; do not edit by hand.", "",
-        *facts, "", *table_sections(results["table_one"]), ""])
+        *facts, "", *(table_sections(results["table_one"]) if results["table_one"] else []),
+        *(["## Validation sweeps", "", sweeps_markdown(sweeps)] if sweeps else []), ""])
 
 
 def main(argv: list[str] | None = None) -> None:
-    """`cape-report RESULTS_JSON [--out PAGE]`: a run's tables as Markdown, from its results.json."""
+    """`cape-report RESULTS_JSON [--out PAGE] [--sweeps]`: a run's tables as Markdown, from its results.json;
+    `--sweeps`: only its validation sweeps' tables, each naming the best setting of every row."""
     import argparse
 
     parser = argparse.ArgumentParser(description=main.__doc__)
     parser.add_argument("results", type=Path, help="a run's results.json (or the run's folder)")
     parser.add_argument("--out", type=Path, help="write the page here (default: print it)")
+    parser.add_argument("--sweeps", action="store_true",
+                        help="only the validation sweeps (a cape-reproduce config with 'sweeps', e.g. sweep_dp)")
     args = parser.parse_args(argv)
     path = args.results / "results.json" if args.results.is_dir() else args.results
     try:
@@ -363,7 +488,13 @@ def main(argv: list[str] | None = None) -> None:
     if "table_one" not in results or "run" not in results:
         raise SystemExit(f"results: expected a cape-reproduce results.json with 'run' and 'table_one', got "
                          f"keys {sorted(results)} in {str(path)!r}")
-    page = results_document(results, " ".join(argv if argv is not None else sys.argv[1:]))
+    if args.sweeps:
+        if not results.get("sweeps"):
+            raise SystemExit(f"results: expected the results of a run with sweeps ('sweeps' with points), got "
+                             f"none in {str(path)!r}")
+        page = sweeps_markdown(results["sweeps"]) + "\n"
+    else:
+        page = results_document(results, " ".join(argv if argv is not None else sys.argv[1:]))
     if args.out:
         args.out.write_text(page)
     else:
@@ -377,7 +508,7 @@ def write_report(results_dir: Path, run_info: dict, job_names: Iterable[str] | N
     records = [r for r in load_records(results_dir, job_names)
                if r["study"] != "trajectories" or (figure and (r["task"], r["seed"]) == (figure["task"], figure["seed"]))]
     table = table_one(records)
-    markdown = ["# CAPE reproduction: results", "", *table_sections(table)]
+    markdown = ["# CAPE reproduction: results", "", *(table_sections(table) if table else [])]
     sections = {
         "lambda": ("## SR vs guidance strength", sweep_markdown(records, "lambda", "lambda")),
         "m_delta": ("## m x delta (Env3 medium, wrist camera; SR/CR)", m_delta_markdown(records)),
@@ -386,6 +517,9 @@ def write_report(results_dir: Path, run_info: dict, job_names: Iterable[str] | N
     for title, body in sections.values():
         if body:
             markdown += ["", title, "", body]
+    sweeps = sweep_summaries(records, run_info.get("settings", {}).get("sweeps"))
+    if sweeps:
+        markdown += ["", "## Validation sweeps", "", sweeps_markdown(sweeps)]
     plots = []
     if plot_sr_vs_lambda(records, results_dir / "sr_vs_lambda.png"):
         plots.append("sr_vs_lambda.png")
@@ -401,5 +535,6 @@ def write_report(results_dir: Path, run_info: dict, job_names: Iterable[str] | N
     summaries = {study: {f"{m}|{t}|{dict(s)}": summarise(rs) for (m, t, s), rs in group(records, study).items()}
                  for study in ("table", "lambda", "m_delta", "chi", "trajectories")}
     (results_dir / "results.json").write_text(json.dumps(
-        {"run": run_info, "table_one": table, "studies": summaries, "episodes": len(records)}, indent=2))
+        {"run": run_info, "table_one": table, "studies": summaries, "sweeps": sweeps, "episodes": len(records)},
+        indent=2))
     return text

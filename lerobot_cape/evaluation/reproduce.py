@@ -3,6 +3,7 @@
     cape-reproduce                      # default size (the bundled config reproduce_default), CPU
     cape-reproduce --full               # the whole table and the ablations (reproduce_full)
     cape-reproduce --config my_run.json # a config file of your own; a bundled one by name
+    cape-reproduce --config sweep_dp --out results_sweep_dp   # a baseline's validation sweep (docs/sweeps.md)
 
 The bundled configs are package data in `lerobot_cape/evaluation/configs/`, so a plain
 `pip install` runs the same job as the source tree.
@@ -11,6 +12,12 @@ Each stage skips itself when its output already exists, so an interrupted run re
 written is overwritten except the report. Episode seeds are benchmark episode indices (layout =
 seed // 5, initial pose = seed % 5); the environment derives its layouts from its own evaluation
 seed base, disjoint from the data seed.
+
+A config's `sweeps` (the bundled sweep_*.json) are validation sweeps of the baseline rows' own settings, on
+validation layouts only: each a few rows on a few tasks at every point of a grid. A point may set Diffusion
+Policy's (horizon, n_action_steps): each such chunk is a `lerobot-train --policy.type=diffusion` training of its
+own (`train_dp` with that chunk, the same data, steps and seed), made once and reused by every point on it.
+Only the checkpoints some job needs are trained (an OMPL sweep trains nothing and makes no data).
 """
 
 from __future__ import annotations
@@ -31,6 +38,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from lerobot_cape.evaluation.classical import CLASSICAL_PLANNERS
 from lerobot_cape.evaluation.methods import (
     DIFFUSION_POLICY_PLANNERS,
     METHODS,
@@ -81,19 +89,23 @@ def plan_jobs(config: dict) -> list[Job]:
     if latency:
         from lerobot_cape.evaluation.realtime import LatencySettings
 
-        LatencySettings.from_config(latency)  # a bad field fails before any job runs
+        # A bad field, or a calibration without some row's unit costs, fails before any job runs.
+        LatencySettings.from_config(latency).require_planners(job.overrides.get("planner") for job in _study_jobs(config))
     return [dataclasses.replace(job, inference=dict(inference), latency=dict(latency)) for job in _study_jobs(config)]
 
 
 def _study_jobs(config: dict) -> list[Job]:
     jobs = []
-    table_episodes = spread_episodes(config["table"]["episodes"])
-    tasks = config["table"].get("tasks", [c.task for c in TABLE_CELLS])
-    methods = config["table"].get("methods", list(METHODS))  # a validation run compares a few rows
-    for cell in (c for c in TABLE_CELLS if c.task in tasks):
-        for method in methods:
-            jobs.append(Job(method, cell.task, table_episodes, method_settings(method, cell.task), "table",
-                            videos=config["table"].get("videos", 0)))
+    table = config.get("table")  # a sweep config has none
+    if table:
+        table_episodes = spread_episodes(table["episodes"])
+        tasks = table.get("tasks", [c.task for c in TABLE_CELLS])
+        methods = table.get("methods", list(METHODS))  # a validation run compares a few rows
+        for cell in (c for c in TABLE_CELLS if c.task in tasks):
+            for method in methods:
+                jobs.append(Job(method, cell.task, table_episodes, method_settings(method, cell.task), "table",
+                                videos=table.get("videos", 0)))
+    jobs += _sweep_jobs(config)
     sweeps = config.get("ablations", {})
     if "lambda" in sweeps:
         sweep = sweeps["lambda"]
@@ -115,6 +127,68 @@ def _study_jobs(config: dict) -> list[Job]:
         for chi in sweep["values"]:
             jobs.append(Job("CAPE", sweep["task"], spread_episodes(sweep["episodes"]),
                             {**method_settings("CAPE", sweep["task"]), "chi": chi}, "chi"))
+    return jobs
+
+
+SWEEP_KEYS = ("methods", "tasks", "episodes", "grid", "description")
+SWEEP_PREFIX = "sweep_"  # a sweep's jobs have study "sweep_<name>"
+DP_CHUNK = ("horizon", "n_action_steps")  # set together: each pair is a Diffusion Policy training of its own
+
+
+def sweep_points(name: str, grid: dict) -> list[dict]:
+    """Every point of a sweep's grid, in the grid's order: the product of its axes. An axis is a list of
+    values of the setting it names, or a list of objects, each a point's values of several settings that
+    go together (Diffusion Policy's horizon and n_action_steps)."""
+    where = f"sweeps.{name}.grid"
+    if not isinstance(grid, dict) or not grid:
+        raise ValueError(f"{where}: expected an object of axes {{setting: [values]}}, got {grid!r}")
+    points = [{}]
+    for axis, values in grid.items():
+        if not isinstance(values, list) or not values:
+            raise ValueError(f"{where}.{axis}: expected a non-empty list of values, got {values!r}")
+        if any(isinstance(v, dict) for v in values) and not all(isinstance(v, dict) and v for v in values):
+            raise ValueError(f"{where}.{axis}: expected only values or only objects of settings, got {values!r}")
+        settings = values if isinstance(values[0], dict) else [{axis: v} for v in values]
+        points = [{**point, **s} for point in points for s in settings]
+    for point in points:
+        if any(k in point for k in DP_CHUNK) and not all(k in point for k in DP_CHUNK):
+            raise ValueError(f"{where}: expected horizon and n_action_steps together (each pair is a training "
+                             f"of its own), got {point}")
+    return points
+
+
+def _sweep_jobs(config: dict) -> list[Job]:
+    """The validation sweeps' jobs (`config["sweeps"]`, issue 24): for each sweep, each method on each task at
+    each point of its grid, on the same episodes. On validation layouts only: a sweep chooses a row's
+    settings, which the evaluation layouts must not see."""
+    sweeps = config.get("sweeps") or {}
+    if not sweeps:
+        return []
+    split = config.get("env", {}).get("layout_split")
+    if split != "validation":
+        raise ValueError(f"env.layout_split: a config with sweeps runs on validation layouts only, got {split!r}")
+    jobs = []
+    for name, sweep in sweeps.items():
+        if not name.replace("_", "").isalnum() or not name.islower():
+            raise ValueError(f"sweeps: expected names of lower-case letters, digits and '_', got {name!r}")
+        unknown = sorted(set(sweep) - set(SWEEP_KEYS))
+        if unknown:
+            raise ValueError(f"sweeps.{name}: expected keys among {list(SWEEP_KEYS)}, got {unknown}")
+        methods = sweep.get("methods") or []
+        bad = [m for m in methods if m not in METHODS]
+        if not methods or bad:
+            raise ValueError(f"sweeps.{name}.methods: expected rows among {list(METHODS)}, got {methods!r}")
+        if not sweep.get("tasks"):
+            raise ValueError(f"sweeps.{name}.tasks: expected a non-empty list of env tasks, got {sweep.get('tasks')!r}")
+        episodes = spread_episodes(sweep["episodes"])
+        for task in sweep["tasks"]:
+            for method in methods:
+                for point in sweep_points(name, sweep.get("grid")):
+                    if any(k in point for k in DP_CHUNK) and METHODS[method]["planner"] not in DIFFUSION_POLICY_PLANNERS:
+                        raise ValueError(f"sweeps.{name}.grid: horizon and n_action_steps are Diffusion Policy's "
+                                         f"trainings, got them for {method!r}")
+                    jobs.append(Job(method, task, episodes, {**method_settings(method, task), **point},
+                                    SWEEP_PREFIX + name))
     return jobs
 
 
@@ -221,48 +295,115 @@ def train(config: dict, out: Path, dataset_root: Path) -> tuple[Path, bool]:
     return checkpoint, True
 
 
-def train_dp(config: dict, out: Path, dataset_root: Path) -> tuple[Path, bool]:
-    """LeRobot's Diffusion Policy trained by `lerobot-train --policy.type=diffusion` on the same demonstrations
-    (`config["train_dp"]` is that lerobot-train config), and its `cape_dp_guidance` checkpoint under
-    `out/dp_guidance`; returns that and whether it was trained now."""
-    from lerobot_cape.dp_guidance.checkpoint import write_guided_checkpoint
+def _diffusion_default(name: str):
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    return {f.name: f.default for f in dataclasses.fields(DiffusionConfig)}[name]
+
+
+def trained_dp_chunk(config: dict) -> tuple[int, int]:
+    """(horizon, n_action_steps) of the Diffusion Policy `config["train_dp"]` trains (LeRobot's defaults
+    unless it sets them): the table's DP rows run on it."""
+    policy = config["train_dp"].get("policy", {})
+    return tuple(int(policy.get(k, _diffusion_default(k))) for k in DP_CHUNK)
+
+
+def checkpoint_dp_chunk(path: Path) -> tuple[int, int]:
+    """(horizon, n_action_steps) of a `diffusion` or `cape_dp_guidance` checkpoint."""
+    saved = json.loads((path / "config.json").read_text())
+    return tuple(int(saved.get(k, _diffusion_default(k))) for k in DP_CHUNK)
+
+
+def job_dp_chunk(job: Job) -> tuple[int, int] | None:
+    """The chunk a DP job's point asks for (a sweep's), None when it runs on the table's DP checkpoint."""
+    if "horizon" not in job.overrides:
+        return None
+    return int(job.overrides["horizon"]), int(job.overrides["n_action_steps"])
+
+
+def check_dp_chunk(config: dict, chunk: tuple[int, int]) -> None:
+    """Refuses a (horizon, n_action_steps) LeRobot's Diffusion Policy cannot train or run, before any training:
+    the U-Net halves the horizon len(down_dims) times, and a chunk's executed actions start at the
+    current observation, the last of n_obs_steps (`DiffusionPolicy.select_action`)."""
+    policy = config["train_dp"].get("policy", {})
+    horizon, n_action_steps = chunk
+    down_dims = policy.get("down_dims", _diffusion_default("down_dims"))
+    n_obs_steps = int(policy.get("n_obs_steps", _diffusion_default("n_obs_steps")))
+    factor = 2 ** len(down_dims)
+    if horizon < factor or horizon % factor:
+        raise ValueError(f"horizon: expected a multiple of 2**len(down_dims) = {factor} (train_dp.policy.down_dims "
+                         f"{list(down_dims)}), got {horizon}")
+    if not 1 <= n_action_steps <= horizon - n_obs_steps + 1:
+        raise ValueError(f"n_action_steps: expected 1..horizon - n_obs_steps + 1 = {horizon - n_obs_steps + 1} "
+                         f"(horizon {horizon}, n_obs_steps {n_obs_steps}), got {n_action_steps}")
+
+
+def _dp_suffix(config: dict, chunk: tuple[int, int] | None) -> str:
+    """"" for the table's DP training (folders train_dp, dp_guidance), "_h16_a8" for another chunk's."""
+    return "" if chunk is None or chunk == trained_dp_chunk(config) else f"_h{chunk[0]}_a{chunk[1]}"
+
+
+_DP_DATASET_LOCK = threading.Lock()  # the trainings run in threads; the converted dataset is made once
+
+
+def _dp_dataset(out: Path, dataset_root: Path) -> Path:
     from lerobot_cape.dp_guidance.dataset import goal_as_environment_state
 
-    guided = out / "dp_guidance"
-    if (guided / "config.json").exists():
-        print(f"[train_dp] reusing {guided}")
-        return guided, False
     dp_dataset = out / "dataset_dp"
-    if not (dp_dataset / "meta" / "info.json").exists():
-        shutil.rmtree(dp_dataset, ignore_errors=True)
-        goal_as_environment_state(dataset_root, dp_dataset, DP_DATASET_REPO_ID)
-    train_dir = out / "train_dp"
+    with _DP_DATASET_LOCK:
+        if not (dp_dataset / "meta" / "info.json").exists():
+            shutil.rmtree(dp_dataset, ignore_errors=True)
+            goal_as_environment_state(dataset_root, dp_dataset, DP_DATASET_REPO_ID)
+    return dp_dataset
+
+
+def train_dp(config: dict, out: Path, dataset_root: Path, chunk: tuple[int, int] | None = None) -> tuple[Path, bool]:
+    """LeRobot's Diffusion Policy trained by `lerobot-train --policy.type=diffusion` on the same demonstrations
+    (`config["train_dp"]` is that lerobot-train config; `chunk`: (horizon, n_action_steps) instead of its own,
+    the same data, steps and seed), and its `cape_dp_guidance` checkpoint under `out/dp_guidance` (another
+    chunk's: `out/dp_guidance_h16_a8`); returns that and whether it was trained now."""
+    from lerobot_cape.dp_guidance.checkpoint import write_guided_checkpoint
+
+    suffix = _dp_suffix(config, chunk)
+    guided = out / f"dp_guidance{suffix}"
+    if (guided / "config.json").exists():
+        print(f"[train_dp{suffix}] reusing {guided}")
+        return guided, False
+    dp_dataset = _dp_dataset(out, dataset_root)
+    train_dir = out / f"train_dp{suffix}"
     if train_dir.exists():  # an interrupted run: lerobot-train refuses an existing output dir
-        shutil.move(train_dir, out / f"train_dp.interrupted.{int(time.time())}")
-    train_config = out / "train_dp.json"
-    train_config.write_text(json.dumps({**config["train_dp"], "dataset": {"repo_id": DP_DATASET_REPO_ID}}, indent=2))
+        shutil.move(train_dir, out / f"train_dp{suffix}.interrupted.{int(time.time())}")
+    train_config = out / f"train_dp{suffix}.json"
+    settings = {**config["train_dp"], "dataset": {"repo_id": DP_DATASET_REPO_ID}}
+    if suffix:
+        check_dp_chunk(config, chunk)
+        settings["policy"] = {**settings.get("policy", {}), **dict(zip(DP_CHUNK, chunk, strict=True))}
+    train_config.write_text(json.dumps(settings, indent=2))
     _run([sys.executable, "-m", "lerobot.scripts.lerobot_train", f"--config_path={train_config}",
-          f"--dataset.root={dp_dataset}", f"--output_dir={train_dir}"], out / "train_dp.log")
+          f"--dataset.root={dp_dataset}", f"--output_dir={train_dir}"], out / f"train_dp{suffix}.log")
     write_guided_checkpoint(train_dir / "checkpoints" / "last" / "pretrained_model", guided)
     return guided, True
 
 
-def train_both(config: dict, out: Path, dataset_root: Path, clock: StageClock) -> tuple[Path, Path]:
-    """CAPE's and Diffusion Policy's trainings side by side: each runs one torch thread, so on two or
-    more cores the pair takes about as long as the slower one instead of their sum."""
+def train_all(config: dict, out: Path, dataset_root: Path, clock: StageClock, cape: bool,
+              dp_chunks: list[tuple[int, int] | None]) -> tuple[Path | None, dict]:
+    """CAPE's training (if `cape`) and one Diffusion Policy training per chunk of `dp_chunks` (None: the table's),
+    two at a time: each runs one torch thread, so on two or more cores a pair takes about as long as the
+    slower one instead of their sum. Returns CAPE's checkpoint and {chunk: cape_dp_guidance checkpoint}."""
 
-    def timed(stage: str, run) -> Path:
+    def timed(stage: str, run, *args) -> Path:
         started = time.perf_counter()
-        path, trained = run(config, out, dataset_root)
+        path, trained = run(config, out, dataset_root, *args)
         if trained:
             clock.record(stage, started)
         return path
 
     side_by_side = (os.cpu_count() or 1) >= 2
     with ThreadPoolExecutor(max_workers=2 if side_by_side else 1) as pool:
-        cape = pool.submit(timed, "train_s", train)
-        dp = pool.submit(timed, "train_dp_s", train_dp)
-        return cape.result(), dp.result()
+        cape_future = pool.submit(timed, "train_s", train) if cape else None
+        dp_futures = {chunk: pool.submit(timed, f"train_dp{_dp_suffix(config, chunk)}_s", train_dp, chunk)
+                      for chunk in dp_chunks}
+        return (cape_future.result() if cape_future else None), {c: f.result() for c, f in dp_futures.items()}
 
 
 def _job_worker(policy_path: str, job: Job, out: str, env_kwargs: dict,
@@ -276,9 +417,12 @@ def _job_worker(policy_path: str, job: Job, out: str, env_kwargs: dict,
     return job.name, len(records), time.perf_counter() - started
 
 
-def evaluate(jobs: list[Job], config: dict, out: Path, policy_path: Path, workers: int,
-             dp_policy_path: Path | None = None) -> None:
-    """Runs `jobs`; the DP rows' on `dp_policy_path` (a `cape_dp_guidance` checkpoint), the rest on `policy_path`."""
+def evaluate(jobs: list[Job], config: dict, out: Path, policy_path: Path | None, workers: int,
+             dp_policy_path: Path | dict | None = None) -> None:
+    """Runs `jobs`; the DP rows' on `dp_policy_path` (a `cape_dp_guidance` checkpoint, or {chunk: checkpoint}
+    with None the table's: each job on its chunk's, `job_dp_chunk`), the rest on `policy_path` (None: no
+    job needs a checkpoint, e.g. only the OMPL rows)."""
+    dp_paths = dp_policy_path if isinstance(dp_policy_path, dict) else {None: dp_policy_path}
     jobs = [j for j in jobs if not _job_done(out, j)]
     total = sum(len(j.episodes) for j in jobs)
     print(f"[eval] {len(jobs)} jobs, {total} episodes, {workers} worker(s)", flush=True)
@@ -291,7 +435,7 @@ def evaluate(jobs: list[Job], config: dict, out: Path, policy_path: Path, worker
     with (context.Manager() as manager, ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool,
           tqdm(total=total, desc="[eval]", unit="episode") as progress):
         done_episodes = manager.Queue()
-        pending = {pool.submit(_job_worker, str(dp_policy_path if job.overrides.get("planner") in
+        pending = {pool.submit(_job_worker, str(dp_paths[job_dp_chunk(job)] if job.overrides.get("planner") in
                                                 DIFFUSION_POLICY_PLANNERS else policy_path),
                                job, str(out), env_kwargs, done_episodes)
                    for job in jobs}
@@ -319,6 +463,65 @@ def _guided_checkpoint(path: Path, out: Path) -> Path:
     return write_guided_checkpoint(path, out / "dp_guidance")
 
 
+def prepare_checkpoints(config: dict, out: Path, jobs: list[Job], clock: StageClock, policy_path: Path | None = None,
+                        dp_policy_path: Path | None = None,
+                        figure: bool = False) -> tuple[Path | None, dict, list[Job]]:
+    """(CAPE's checkpoint, {DP chunk: cape_dp_guidance checkpoint}, the jobs that have their checkpoint),
+    training here what is not given and some job needs.
+
+    CAPE's (the cape rows and the figure) is `policy_path`, else trained from `config["train"]`. The table's
+    DP rows (chunk None) run on `dp_policy_path`, else, without `policy_path`, on the one `config["train_dp"]`
+    trains; they are left out with `policy_path` alone. A sweep's DP point runs on the checkpoint of its
+    (horizon, n_action_steps): `dp_policy_path` where that is its chunk, else `config["train_dp"]` trained
+    with that chunk (also with `policy_path`: a sweep adds trainings beside a run's checkpoints). Nothing is
+    trained, not even the data made, when no job needs it (a sweep of the OMPL rows).
+    """
+    dp_jobs = [j for j in jobs if j.overrides.get("planner") in DIFFUSION_POLICY_PLANNERS]
+    cape_jobs = [j for j in jobs if j not in dp_jobs and j.overrides.get("planner") not in CLASSICAL_PLANNERS]
+    dp_paths: dict = {}
+    if dp_policy_path is not None:
+        given = _guided_checkpoint(dp_policy_path, out)
+        dp_paths = {None: given, checkpoint_dp_chunk(given): given}
+    trainable = "data" in config and "train_dp" in config
+    table_chunk = trained_dp_chunk(config) if trainable else None
+
+    def training(chunk):  # the table's chunk asked for by name is the table's training
+        return None if chunk == table_chunk else chunk
+
+    to_train: list = []
+    for job in dp_jobs:
+        chunk = job_dp_chunk(job)
+        if chunk in dp_paths or not trainable or (chunk is None and policy_path is not None):
+            continue
+        if training(chunk) not in to_train:
+            if chunk is not None:
+                check_dp_chunk(config, chunk)  # a chunk LeRobot refuses fails before any training
+            to_train.append(training(chunk))
+    train_cape = policy_path is None and bool(cape_jobs or figure)
+    if train_cape or to_train:
+        stage_started = time.perf_counter()
+        dataset_root, made = make_data(config, out)
+        if made:
+            clock.record("data_s", stage_started)
+        cape_path, trained = train_all(config, out, dataset_root, clock, train_cape, to_train)
+        policy_path = policy_path or cape_path
+        for job in dp_jobs:
+            chunk = job_dp_chunk(job)
+            if chunk not in dp_paths and training(chunk) in trained:
+                dp_paths[chunk] = trained[training(chunk)]
+    for job in dp_jobs:
+        chunk = job_dp_chunk(job)
+        if chunk is not None and chunk in dp_paths and checkpoint_dp_chunk(dp_paths[chunk]) != chunk:
+            raise SystemExit(f"{dp_paths[chunk]}: expected a checkpoint with (horizon, n_action_steps) {chunk} for "
+                             f"{job.name}, got {checkpoint_dp_chunk(dp_paths[chunk])}")
+    missing = sorted({job.method if job_dp_chunk(job) is None else f"{job.method} {job_dp_chunk(job)}"
+                      for job in dp_jobs if job_dp_chunk(job) not in dp_paths})
+    if missing:
+        print(f"[eval] no DP checkpoint (--dp-policy-path, or data and train_dp in the config) for {missing}: "
+              "left out", flush=True)
+    return policy_path, dp_paths, [j for j in jobs if j not in dp_jobs or job_dp_chunk(j) in dp_paths]
+
+
 def source_commit() -> str | None:
     """The git commit the package runs from ("+changes" when the tree differs from it), None outside a
     checkout (an installed wheel)."""
@@ -342,7 +545,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--policy-path", type=Path, help="evaluate this checkpoint instead of training one")
     parser.add_argument("--dp-policy-path", type=Path,
                         help="with --policy-path: the DP rows' checkpoint (type diffusion or cape_dp_guidance); "
-                             "without it they are left out")
+                             "without it they are left out; a sweep's other (horizon, n_action_steps) are trained")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     args = parser.parse_args(argv)
     config_path = resolve_config("reproduce_full" if args.full else args.config)
@@ -358,26 +561,14 @@ def main(argv: list[str] | None = None) -> None:
 
     clock = StageClock(args.out)
     started = time.perf_counter()
-    dp_policy_path = args.dp_policy_path
-    if args.policy_path:
-        policy_path = args.policy_path
-    else:
-        stage_started = time.perf_counter()
-        dataset_root, made = make_data(config, args.out)
-        if made:
-            clock.record("data_s", stage_started)
-        policy_path, dp_policy_path = train_both(config, args.out, dataset_root, clock)
-    if dp_policy_path is not None:
-        dp_policy_path = _guided_checkpoint(dp_policy_path, args.out)
+    jobs = plan_jobs(config)  # a bad config fails here, before any training
+    figure = config.get("trajectory_figure")
+    policy_path, dp_paths, jobs = prepare_checkpoints(config, args.out, jobs, clock, args.policy_path,
+                                                      args.dp_policy_path, figure=bool(figure))
     stage_started = time.perf_counter()
-    jobs = plan_jobs(config)
-    if dp_policy_path is None:
-        print("[eval] no DP checkpoint (--dp-policy-path): the DP rows are left out", flush=True)
-        jobs = [j for j in jobs if j.overrides.get("planner") not in DIFFUSION_POLICY_PLANNERS]
-    evaluate(jobs, config, args.out, policy_path, args.workers, dp_policy_path)
+    evaluate(jobs, config, args.out, policy_path, args.workers, dp_paths)
     # This run's jobs only: the folder may keep an earlier run's files with other settings (to resume them).
     job_names = [job.name for job in jobs]
-    figure = config.get("trajectory_figure")
     if figure:
         figure_seed, why = figure["seed"], "set in the config"
         if figure_seed == FIGURE_AUTO:
@@ -393,14 +584,18 @@ def main(argv: list[str] | None = None) -> None:
 
     from lerobot_cape.evaluation.report import write_report
 
-    stages = {"eval_s": clock.times["eval_s"]} if args.policy_path else dict(clock.times)
+    # With --policy-path nothing of the table's was trained; a sweep's DP trainings (and their data) may have been.
+    stages = {k: v for k, v in clock.times.items()
+              if not args.policy_path or k in ("eval_s", "data_s") or k.startswith("train_dp")}
     run_info = {
         "command": " ".join(["cape-reproduce", *(argv if argv is not None else sys.argv[1:])]),
         "config": config_path.name,
         "layout_split": split,
         "settings": config,
-        "policy_path": str(policy_path),
-        "dp_policy_path": None if dp_policy_path is None else str(dp_policy_path),
+        "policy_path": None if policy_path is None else str(policy_path),
+        "dp_policy_path": None if dp_paths.get(None) is None else str(dp_paths[None]),
+        # Every DP checkpoint a job ran on, by its chunk (a sweep's trainings).
+        "dp_policy_paths": {f"horizon {c[0]}, n_action_steps {c[1]}": str(p) for c, p in dp_paths.items() if c},
         "commit": source_commit(),
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.platform()}",
         # Every stage's own time, summed over the invocations that ran it (a resumed run reuses stages).

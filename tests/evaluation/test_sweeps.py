@@ -1,0 +1,194 @@
+"""The validation sweeps of the baseline rows (issue 24): the bundled sweep configs plan every point on validation
+layouts, and one tiny run of them (two real DP trainings, the MPD and OMPL rows) records each point's settings
+and names each row's best setting."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from lerobot_cape.evaluation import reproduce
+from lerobot_cape.evaluation.report import main as report_main, sweep_summary
+from lerobot_cape.evaluation.reproduce import (
+    check_dp_chunk,
+    plan_jobs,
+    resolve_config,
+    sweep_points,
+    trained_dp_chunk,
+)
+
+TASKS = ["concept_full", "medium_wrist", "crossing_full"]  # Env1, Env3 wrist, a moving scene
+CHUNKS = {(16, 8), (32, 16), (64, 32)}
+
+
+def _config(name: str) -> dict:
+    return json.loads(resolve_config(name).read_text())
+
+
+def _points(jobs, method: str, *keys) -> dict:
+    """{task: [the point's values of `keys`, per job]} of one method's jobs."""
+    points: dict = {}
+    for job in jobs:
+        if job.method == method:
+            points.setdefault(job.task, []).append(tuple(job.overrides[k] for k in keys))
+    return points
+
+
+def test_the_dp_sweep_trains_each_chunk_on_the_full_runs_data_and_steps_and_crosses_guidance_strength():
+    config = _config("sweep_dp")
+    full = _config("reproduce_full")
+    assert config["data"] == full["data"] and config["train_dp"] == full["train_dp"]  # same demonstrations, steps
+    jobs = plan_jobs(config)
+    assert all(len(job.episodes) == 20 and job.study.startswith("sweep_dp") for job in jobs)
+    dp = _points(jobs, "DP", "horizon", "n_action_steps")
+    assert sorted(dp) == sorted(TASKS) and all(set(p) == CHUNKS and len(p) == 3 for p in dp.values())
+    guided = _points(jobs, "DP+Guidance", "horizon", "n_action_steps", "guidance_scale")
+    scales = config["sweeps"]["dp_guidance"]["grid"]["guidance_scale"]
+    assert len(scales) == 3 and min(scales) < config["inference"]["guidance_scale"] < max(scales)
+    assert all(set(p) == {(*c, s) for c in CHUNKS for s in scales} for p in guided.values())
+    for chunk in CHUNKS:
+        check_dp_chunk(config, chunk)  # LeRobot accepts every point
+    assert trained_dp_chunk(config) == (64, 32)  # the table's training is the (64, 32) point
+
+
+def test_the_mpd_and_ompl_sweeps_cover_their_grids_on_every_cell():
+    jobs = plan_jobs(_config("sweep_mpd"))
+    assert all(set(p) == {(4,), (16,), (64,)} for p in _points(jobs, "MPD", "plan_candidates").values())
+    refine = _points(jobs, "MPD+Refine", "plan_candidates", "m")
+    assert sorted(refine) == sorted(TASKS)
+    assert all(set(p) == {(k, m) for k in (4, 16, 64) for m in (1, 2, 4)} for p in refine.values())
+    jobs = plan_jobs(_config("sweep_ompl"))
+    ompl = _points(jobs, "OMPL (observed cloud)", "plan_time_limit_s", "m")
+    assert sorted(ompl) == sorted(TASKS)
+    assert all(set(p) == {(b, m) for b in (0.25, 1.0, 4.0) for m in (None, 2, 8)} for p in ompl.values())
+    assert len({job.name for job in jobs}) == len(jobs) == 27  # one file per point and task
+
+
+def test_a_sweep_runs_on_validation_layouts_only():
+    config = {**_config("sweep_ompl"), "env": {"layout_split": "eval"}}
+    with pytest.raises(ValueError, match="env.layout_split: a config with sweeps runs on validation layouts only"):
+        plan_jobs(config)
+
+
+def test_a_chunk_lerobot_refuses_fails_before_training():
+    config = _config("sweep_dp")  # down_dims of 3 stages: horizons in multiples of 8; n_obs_steps 2
+    with pytest.raises(ValueError, match=r"horizon: expected a multiple of 2\*\*len\(down_dims\) = 8"):
+        check_dp_chunk(config, (20, 8))
+    with pytest.raises(ValueError, match=r"n_action_steps: expected 1..horizon - n_obs_steps \+ 1 = 15"):
+        check_dp_chunk(config, (16, 16))
+    with pytest.raises(ValueError, match="expected horizon and n_action_steps together"):
+        sweep_points("dp", {"horizon": [16, 32]})
+    assert sweep_points("x", {"a": [{"h": 1, "n": 2}, {"h": 3, "n": 4}], "b": [5, 6]}) == [
+        {"h": 1, "n": 2, "b": 5}, {"h": 1, "n": 2, "b": 6}, {"h": 3, "n": 4, "b": 5}, {"h": 3, "n": 4, "b": 6}]
+
+
+def _record(k: int, outcome: str, seconds: float) -> dict:
+    return {"study": "sweep_mpd", "method": "MPD", "task": "concept_full", "seed": 0, "outcome": outcome,
+            "overrides": {"planner": "mpd", "plan_candidates": k}, "first_plan_s": [seconds], "refinement_s": [],
+            "steps": 10, "hand_collision": False, "path_length": 1.0, "turning_angle": 0.0,
+            "mean_squared_jerk": 0.0}
+
+
+def test_the_best_point_has_the_highest_sr_and_a_tie_goes_to_the_faster_call():
+    records = [_record(4, "collision", 0.1), _record(16, "success", 0.5), _record(64, "success", 0.9)]
+    best = sweep_summary(records, {"plan_candidates": [4, 16, 64]})["best"]["MPD"]
+    assert best["settings"] == {"plan_candidates": 16} and "tied with 1 other" in best["why"]
+    records[0]["outcome"] = "success"
+    assert sweep_summary(records)["best"]["MPD"]["settings"] == {"plan_candidates": 4}
+
+
+# --- one tiny run of the bundled sweeps -------------------------------------------------------------------
+
+def _tiny(tmp: Path) -> Path:
+    """The bundled sweeps at smoke size in one config, 2 episodes on Env1 per point: two chunks of the DP sweep
+    (two real, tiny lerobot-train trainings), DP+Guidance at the first chunk and two strengths, two K of the
+    MPD sweep, MPD+Refine at two m, two budgets of the OMPL sweep."""
+    smoke = _config("reproduce_smoke")
+    dp, mpd, ompl = _config("sweep_dp"), _config("sweep_mpd"), _config("sweep_ompl")
+    sweeps = {**dp["sweeps"], **mpd["sweeps"], **ompl["sweeps"]}
+    sweeps["dp"]["grid"]["chunk"] = sweeps["dp"]["grid"]["chunk"][:2]
+    sweeps["dp_guidance"]["grid"] = {"chunk": sweeps["dp"]["grid"]["chunk"][:1],
+                                     "guidance_scale": sweeps["dp_guidance"]["grid"]["guidance_scale"][:2]}
+    sweeps["mpd"]["grid"]["plan_candidates"] = sweeps["mpd"]["grid"]["plan_candidates"][:2]
+    sweeps["mpd_refine"]["grid"] = {"plan_candidates": [4], "m": sweeps["mpd_refine"]["grid"]["m"][:2]}
+    sweeps["ompl"]["grid"] = {"plan_time_limit_s": ompl["sweeps"]["ompl"]["grid"]["plan_time_limit_s"][:2],
+                              "m": [None]}
+    for sweep in sweeps.values():
+        sweep.update(tasks=["concept_full"], episodes=2)
+    config = {**dp, "data": {"num_trajectories": 8, "seed": 0}, "train_dp": smoke["train_dp"],
+              "env": {**dp["env"], "max_episode_steps": 12}, "sweeps": sweeps}
+    path = tmp / "tiny_sweeps.json"
+    path.write_text(json.dumps(config, indent=2))
+    return path
+
+
+@pytest.fixture(scope="module")
+def tiny_sweeps(tmp_path_factory, tiny_cape_checkpoint):
+    tmp = tmp_path_factory.mktemp("sweeps")
+    out = tmp / "out"
+    argv = ["--config", str(_tiny(tmp)), "--out", str(out),
+            "--policy-path", str(tiny_cape_checkpoint)]
+    reproduce.main(argv)
+    return out, argv
+
+
+@pytest.mark.slow
+def test_each_point_ran_with_its_settings_and_each_chunk_was_trained(tiny_sweeps):
+    out, _ = tiny_sweeps
+    results = json.loads((out / "results.json").read_text())
+    sweeps = results["sweeps"]
+    assert {name: len(s["points"]) for name, s in sweeps.items()} == {
+        "dp": 2, "dp_guidance": 2, "mpd": 2, "mpd_refine": 2, "ompl": 2}
+    assert results["run"]["layout_split"] == "validation" and results["table_one"] == {}
+    for chunk in ((16, 8), (32, 16)):
+        trained = json.loads((out / f"dp_guidance_h{chunk[0]}_a{chunk[1]}" / "config.json").read_text())
+        assert (trained["horizon"], trained["n_action_steps"]) == chunk
+    assert not (out / "train").exists()  # CAPE came from --policy-path: nothing else trained
+    records = [json.loads(line) for path in (out / "episodes").glob("sweep_*.jsonl")
+               for line in path.read_text().splitlines()]
+    assert len(records) == 10 * 2
+    for sweep in sweeps.values():
+        for point in sweep["points"]:
+            assert point["episodes"] == 2 and point["cells"]["concept_full"]["episodes"] == 2
+            own = [r for r in records if r["method"] == point["method"]
+                   and all(r["overrides"][k] == v for k, v in point["settings"].items())]
+            assert len(own) == 2
+            for record in own:  # what the policy ran with, not only what was asked
+                assert {k: record["effective"][k] for k in point["settings"]} == point["settings"]
+    assert {p["settings"]["plan_time_limit_s"] for p in sweeps["ompl"]["points"]} == {0.25, 1.0}
+    assert all(r["effective"]["guidance_scale"] == 0.0 for r in records if r["method"] == "DP")
+    assert {r["effective"]["guidance_scale"] for r in records if r["method"] == "DP+Guidance"} == {0.02, 0.05}
+    assert {r["effective"]["m"] for r in records if r["method"] == "MPD+Refine"} == {1, 2}
+
+
+@pytest.mark.slow
+def test_the_report_names_each_rows_best_point_from_the_results(tiny_sweeps, capsys):
+    out, _ = tiny_sweeps
+    sweeps = json.loads((out / "results.json").read_text())["sweeps"]
+    for name, method in (("dp", "DP"), ("mpd", "MPD"), ("ompl", "OMPL (observed cloud)")):
+        best = sweeps[name]["best"][method]
+        points = [p for p in sweeps[name]["points"] if p["method"] == method]
+        top = max(p["mean_SR"] for p in points)
+        assert best["mean_SR"] == top and best["settings"] in [p["settings"] for p in points if p["mean_SR"] == top]
+        fastest = min(p["plan_ms_per_call"] for p in points if p["mean_SR"] == top)
+        assert best["plan_ms_per_call"] == fastest
+    capsys.readouterr()
+    report_main([str(out), "--sweeps"])
+    page = capsys.readouterr().out
+    assert page.count("### Sweep `") == 5 and "| DP | 16 | 8 |" in page and "| DP | 32 | 16 |" in page
+    best = sweeps["dp"]["best"]["DP"]["settings"]
+    assert f"Best DP: horizon={best['horizon']}, n_action_steps={best['n_action_steps']} (" in page
+    assert "Best OMPL (observed cloud): plan_time_limit_s=" in page and "## Validation sweeps" in (
+        out / "results.md").read_text()
+
+
+@pytest.mark.slow
+def test_a_rerun_reuses_the_trainings_and_the_episodes(tiny_sweeps, capsys):
+    out, argv = tiny_sweeps
+    before = {p.name: p.read_text() for p in (out / "episodes").glob("*.jsonl")}
+    capsys.readouterr()
+    reproduce.main(argv)
+    printed = capsys.readouterr().out
+    assert "[train_dp_h16_a8] reusing" in printed and "[train_dp_h32_a16] reusing" in printed
+    assert "[eval] 0 jobs, 0 episodes" in printed
+    assert {p.name: p.read_text() for p in (out / "episodes").glob("*.jsonl")} == before
