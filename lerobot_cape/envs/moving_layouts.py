@@ -14,7 +14,11 @@ generator until:
   obstacles and the other moving ones (0.01 m), and MIN_ROBOT_CLEARANCE (0.025 m) from the robot parked
   in each initial configuration and at the goal, so no obstacle ever touches the parked robot;
 - the oracle (moving_oracle.py, the `ompl_oracle` planner) finds a space-time plan for all five
-  episodes, with the RRT seed the policy uses (`oracle_seed`).
+  episodes, with the RRT seed the policy uses (`oracle_seed`), and each plan succeeds when the env plays it.
+
+Every moving obstacle has a footprint of its size class and a full height of 0.28 - 0.36 m
+(moving_obstacles.MOVING_HEIGHT): too tall to pass over under the TCP's 0.3 m ceiling with the 0.02 m
+planning margin.
 
 Placement, planner-agnostic: each moving obstacle crosses (crossing) or stops on (late) the straight
 start-goal segment of its own initial pose, timed against an arm that leaves that start at t = 0 in a
@@ -22,11 +26,11 @@ straight line at the benchmark's pace (`straight_arrival`); of CANDIDATES draws,
 volume (crossing) or rest position (late) comes within CORRIDOR_HALF_WIDTH of the most straight
 start-goal segments is kept.
 
-- crossing: one medium and one small obstacle on lanes 0.2 - 0.3 m long through a point 30 - 75 % along
+- crossing: one medium and one small obstacle on lanes 0.2 - 0.3 m long through a point 25 - 55 % along
   a start-goal segment, within 0.4 rad of square to it, back and forth at 0.1 - 0.3 m/s, on that point
   (give or take TIMING_JITTER) when the straight arm is; boxes aligned with their lane.
 - late: one medium obstacle standing beside every straight start-goal segment (CORRIDOR_HALF_WIDTH clear
-  of each) that waits 0.5 - 0.8 s, then slides 0.15 - 0.3 m onto a segment 50 - 80 % along it, to stop
+  of each) that waits 0.5 - 1.0 s, then slides 0.2 - 0.35 m onto a segment 45 - 75 % along it, to stop
   LATE_LEAD before the straight arm gets there (its speed clipped to 0.1 - 0.3 m/s), and stays.
 """
 
@@ -38,7 +42,7 @@ import json
 import multiprocessing as mp
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -84,11 +88,12 @@ from lerobot_cape.envs.scenes import (
 from lerobot_cape.robot.kinematics import PandaKinematics
 from lerobot_cape.robot.tasks import sample_task
 
-MAX_ATTEMPTS = 200
-CANDIDATES = 30  # valid draws per moving obstacle, the one nearest the most corridors kept
+MAX_ATTEMPTS = 1000
+CANDIDATES = 60  # valid draws per moving obstacle, the one nearest the most corridors kept
 CORRIDOR_HALF_WIDTH = 0.05  # m: a segment within this of an obstacle counts as blocked by it
 TABLE_X, TABLE_Y = (0.0, 1.1), (-0.7, 0.7)  # m, where a swept footprint may lie (on the table)
-CROSSING_AT = (0.3, 0.75)  # fraction of the start-goal segment where a lane crosses it
+CROSSING_AT = (0.25, 0.55)  # fraction of the start-goal segment where a lane crosses it (beyond 0.55 the
+# goal's keep-out rejects most points)
 CROSSING_SKEW = 0.4  # rad, largest angle between a lane and the segment's normal
 CROSSING_HALF_LENGTH = (0.1, 0.15)  # m, how far a lane may reach to either side of its crossing point
 MIN_LANE_LENGTH = 0.2  # m of centre travel
@@ -105,9 +110,10 @@ LATE_SKEW = 0.3  # rad, largest angle between its slide and the segment's normal
 # --- drawing -----------------------------------------------------------------------------------
 
 
-def _shape(size_class: SizeClass, rng: np.random.Generator, direction_angle: float):
+def _shape(size_class: SizeClass, spec: MovingSceneSpec, rng: np.random.Generator, direction_angle: float):
+    """A footprint of `size_class`, the scene's moving height (moving_obstacles.MOVING_HEIGHT)."""
     kind = BOX if rng.uniform() < 0.5 else CYLINDER
-    half_height = rng.uniform(*size_class.height) / 2
+    half_height = rng.uniform(*spec.height_range) / 2
     if kind == BOX:
         size = (rng.uniform(*size_class.half_footprint), rng.uniform(*size_class.half_footprint), half_height)
         yaw = direction_angle + (np.pi / 2 if rng.uniform() < 0.5 else 0.0)
@@ -141,7 +147,7 @@ def _crossing_candidate(size_class, spec: MovingSceneSpec, rng, k, starts_xy, go
     arm from start k would be there."""
     point, _, normal = _segment_point(starts_xy[k], goal_xy, rng.uniform(*CROSSING_AT))
     lane = _rotate(normal, rng.uniform(-CROSSING_SKEW, CROSSING_SKEW))
-    kind, size, yaw = _shape(size_class, rng, float(np.arctan2(lane[1], lane[0])))
+    kind, size, yaw = _shape(size_class, spec, rng, float(np.arctan2(lane[1], lane[0])))
     z = size[-1]
     reach = []
     for sign in (-1.0, 1.0):
@@ -176,7 +182,7 @@ def _late_candidate(size_class, spec: MovingSceneSpec, rng, k, starts_xy, goal_x
     slide = _rotate(side * normal, rng.uniform(-LATE_SKEW, LATE_SKEW))
     travel = rng.uniform(*LATE_TRAVEL)
     start = rest + travel * slide
-    kind, size, yaw = _shape(size_class, rng, float(np.arctan2(slide[1], slide[0])))
+    kind, size, yaw = _shape(size_class, spec, rng, float(np.arctan2(slide[1], slide[0])))
     z = size[-1]
     delay = float(rng.uniform(*spec.delay_range))
     stops = straight_arrival(starts_xy[k], rest) - rng.uniform(*LATE_LEAD)
@@ -330,7 +336,7 @@ def generate_moving_layout(scene: str, index: int, split: str = "eval") -> Layou
 
 
 def _generate(scene: str, index: int, split: str):
-    """(layout, the oracle's plan for each initial pose)."""
+    """(layout, its five episodes' checks: `check_episodes`'s rows)."""
     spec, scene_spec = MOVING_SCENES[scene], SCENES[scene]
     static_spec = SCENES[spec.static_scene]
     split = layout_split(split)
@@ -356,7 +362,10 @@ def _generate(scene: str, index: int, split: str):
             if plans[-1] is None:
                 break
         else:
-            return layout, plans
+            # The oracle's plans are checked in the model; they must also succeed when the env plays them.
+            rows = check_episodes(scene, split, range(5 * index, 5 * index + 5), layout, plans)
+            if all(row["oracle"] == "success" for row in rows):
+                return layout, rows
     raise RuntimeError(f"generate_moving_layout: no valid layout for scene {scene!r} index {index} in "
                        f"{MAX_ATTEMPTS} draws")
 
@@ -387,6 +396,7 @@ def check_episodes(scene: str, split: str, episodes: range = range(N_EPISODES), 
     import lerobot_cape.envs.panda_clutter_env as panda_clutter_env
     from lerobot_cape.evaluation.classical import true_geometry_waypoints
 
+    shipped = panda_clutter_env.get_layout
     if layout is not None:
         panda_clutter_env.get_layout = lambda *args, **kwargs: layout
     env = panda_clutter_env.PandaClutterEnv(scene, "full", layout_split=split)
@@ -410,6 +420,7 @@ def check_episodes(scene: str, split: str, episodes: range = range(N_EPISODES), 
             })
     finally:
         env.close()
+        panda_clutter_env.get_layout = shipped
     return rows
 
 
@@ -424,8 +435,7 @@ def _generate_job(job):
         saved = json.loads(done.read_text())
         return scene, split, index, Layout.from_json(saved["layout"]), saved["rows"], 0.0
     started = time.perf_counter()
-    layout, plans = _generate(scene, index, split)
-    rows = check_episodes(scene, split, range(5 * index, 5 * index + 5), layout, plans)
+    layout, rows = _generate(scene, index, split)
     done.parent.mkdir(parents=True, exist_ok=True)
     done.write_text(json.dumps({"layout": layout.to_json(), "rows": rows}))
     return scene, split, index, layout, rows, time.perf_counter() - started
@@ -464,8 +474,18 @@ def main(argv: list[str] | None = None) -> None:
     # The eval split first, both scenes, then validation.
     jobs = [(s, sp, i, args.partial) for sp in args.splits for s in args.scenes for i in range(N_LAYOUTS)]
     results: dict = {}
+    failed = []
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=context) as pool:
-        for scene, split, index, layout, rows, seconds in pool.map(_generate_job, jobs):
+        futures = {pool.submit(_generate_job, job): job for job in jobs}
+        # As they finish: a layout that finds no valid draw is reported and the others go on (each is kept
+        # under --partial, so a rerun redoes only what is missing).
+        for future in as_completed(futures):
+            try:
+                scene, split, index, layout, rows, seconds = future.result()
+            except RuntimeError as error:
+                failed.append(futures[future][:3])
+                print(f"[moving-layouts] {error}", flush=True)
+                continue
             results.setdefault((scene, split), {})[index] = layout
             outcomes = " ".join(f"{r['oracle']}/{r['naive']}" for r in rows)
             print(f"[moving-layouts] {split} {scene} {index:2d} in {seconds:.1f} s; oracle/naive: {outcomes}",
@@ -473,6 +493,8 @@ def main(argv: list[str] | None = None) -> None:
             if len(results[(scene, split)]) == N_LAYOUTS:
                 path = write_layouts(scene, split, [results[(scene, split)][i] for i in range(N_LAYOUTS)], args.out)
                 print(f"[moving-layouts] wrote {path}", flush=True)
+    if failed:
+        raise SystemExit(f"[moving-layouts] no valid layout for {failed}; nothing written for their scenes")
     print(f"[moving-layouts] {len(jobs)} layouts in {time.perf_counter() - started:.0f} s")
 
 

@@ -44,15 +44,25 @@ class MovingSceneSpec:
     speed_range: tuple[float, float]  # m/s
     repeat: bool  # back and forth for ever (crossing), or once after a delay (late)
     delay_range: tuple[float, float] = (0.0, 0.0)  # s at rest before moving (late)
+    height_range: tuple[float, float] = (0.0, 0.0)  # m, full height of every moving obstacle
 
+
+# Moving obstacles have the small and medium classes' footprints but stand taller than the hand can pass
+# over: the TCP rises at most MAX_TCP_HEIGHT (0.3 m) above the table and the fingertips reach about 0.01 m
+# below it, so over a top at 0.28 m or more no plan keeps the 0.02 m planning margin; it must go round or
+# wait. At the size classes' own heights (at most 0.24 m) a plan simply flew over where a moving obstacle
+# stood at t = 0, and so over its whole lane (docs/benchmark.md, "Moving obstacles": why the heights).
+MOVING_HEIGHT = (0.28, 0.36)
 
 MOVING_SCENES: dict[str, MovingSceneSpec] = {
     # An unhurried hand or a conveyor belt: a medium and a small obstacle across the corridors (a third
     # rarely finds a lane clear of the first two's swept volumes).
-    "crossing": MovingSceneSpec("crossing", "medium", ((MEDIUM, 1), (SMALL, 1)), (0.1, 0.3), True),
+    "crossing": MovingSceneSpec("crossing", "medium", ((MEDIUM, 1), (SMALL, 1)), (0.1, 0.3), True,
+                                height_range=MOVING_HEIGHT),
     # One medium obstacle standing beside every straight start-goal path at t = 0 that slides into the
-    # corridor after the first plan (from 0.5 - 0.8 s) and stops there.
-    "late": MovingSceneSpec("late", "medium", ((MEDIUM, 1),), (0.1, 0.3), False, (0.5, 1.0)),
+    # corridor after the first plan (from 0.5 - 1.0 s) and stops there.
+    "late": MovingSceneSpec("late", "medium", ((MEDIUM, 1),), (0.1, 0.3), False, (0.5, 1.0),
+                            height_range=MOVING_HEIGHT),
 }
 
 
@@ -189,6 +199,10 @@ def check_moving_layout(layout: Layout) -> None:
                              f"height), got {m.kind!r} {m.size}")
         if not all(np.isfinite(m.size)) or min(m.size) <= 0:
             raise ValueError(f"{where}.size: expected positive sizes (m), got {m.size}")
+        h_low, h_high = spec.height_range
+        if not h_low - 1e-9 <= 2 * m.size[-1] <= h_high + 1e-9:
+            raise ValueError(f"{where}.size: expected a full height in [{h_low}, {h_high}] m (scene "
+                             f"{layout.scene}), got {2 * m.size[-1]:.3f}")
         if not (np.isfinite(m.speed) and low <= m.speed <= high):
             raise ValueError(f"{where}.speed: expected a speed in [{low}, {high}] m/s (scene {layout.scene}), "
                              f"got {m.speed}")

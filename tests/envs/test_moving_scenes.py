@@ -15,7 +15,7 @@ from lerobot_cape.envs.layout_generation import (
     START_KEEP_OUT,
     TARGET_KEEP_OUT,
 )
-from lerobot_cape.envs.layouts import get_layout, layout_file, load_layouts
+from lerobot_cape.envs.layouts import PLANNING_MARGIN, get_layout, layout_file, load_layouts
 from lerobot_cape.envs.mjcf import build_model, obstacles_model
 from lerobot_cape.envs.moving_obstacles import (
     MOVING_SCENES,
@@ -27,6 +27,7 @@ from lerobot_cape.envs.panda_clutter_env import PandaClutterEnv
 from lerobot_cape.envs.scenes import LAYOUT_SPLITS, MOVING_SCENE_NAMES, N_LAYOUTS, Layout, parse_task
 from lerobot_cape.perception import TimedVoxelCloud, VoxelCloud
 from lerobot_cape.robot.kinematics import PandaKinematics
+from lerobot_cape.robot.workspace import MAX_TCP_HEIGHT
 
 SPLITS = sorted(LAYOUT_SPLITS)
 
@@ -83,6 +84,10 @@ def test_shipped_moving_layouts_are_valid_over_every_place_their_obstacles_ever_
         swept = [m.swept() for m in layout.moving]
         for m, box in zip(layout.moving, swept, strict=True):
             assert spec.speed_range[0] <= m.speed <= spec.speed_range[1] and m.repeat == spec.repeat
+            # Too tall to pass over: at the TCP's 0.3 m ceiling at most the planning margin is left over the
+            # top, and the fingertips reach below the TCP.
+            assert spec.height_range[0] - 1e-9 <= 2 * m.size[-1] <= spec.height_range[1] + 1e-9
+            assert MAX_TCP_HEIGHT - 2 * m.size[-1] <= PLANNING_MARGIN + 1e-9
             assert box.distance(goal[None])[0] >= GOAL_KEEP_OUT
             assert box.distance(starts).min() >= START_KEEP_OUT
             target = np.array([[*layout.target_position[:2], box.position[2]]])
@@ -103,6 +108,13 @@ def test_a_hand_written_layout_with_a_speed_outside_the_range_or_a_path_through_
         check_moving_layout(fast)
     with pytest.raises(ValueError, match=r"moving\[0\]\.speed"):
         check_moving_layout(Layout.from_json(json.loads(fast.dumps())))
+    short = dataclasses.replace(layout, moving=(dataclasses.replace(
+        layout.moving[0], size=layout.moving[0].size[:-1] + (0.1,),
+        path_start=layout.moving[0].path_start[:2] + (0.1,), path_end=layout.moving[0].path_end[:2] + (0.1,)),
+    ) + layout.moving[1:])
+    with pytest.raises(ValueError, match=r"moving\[0\]\.size: expected a full height in \[0\.28, 0\.36\] m \(scene "
+                                         r"crossing\), got 0\.200"):
+        check_moving_layout(short)
     start = np.asarray(layout.initial_poses[2].tcp_pose[:3])
     m = layout.moving[1]
     through = dataclasses.replace(m, path_start=(start[0] - 0.1, start[1], m.size[-1]),
@@ -237,7 +249,7 @@ def test_the_oracle_planner_reaches_the_goal_through_the_moving_obstacles():
 def test_shipped_layouts_equal_what_the_moving_generator_regenerates():
     from lerobot_cape.envs.moving_layouts import generate_moving_layout
 
-    for scene, index in (("crossing", 4), ("late", 7)):
+    for scene, index in (("crossing", 11), ("late", 8)):  # two of the quickest to draw
         assert generate_moving_layout(scene, index, "eval").dumps() == get_layout(scene, index, "eval").dumps()
 
 
