@@ -527,6 +527,10 @@ class CapeModel(nn.Module):
 
     def eps(self, tau: Tensor, t: int | Tensor, context: TaskContext) -> Tensor:
         """epsilon_theta(tau_t | t, O), from O's `network_context` where `condition` computed it."""
+        if tau.shape[0] != context.start.shape[0]:
+            # The cached keys and values would broadcast a batch-1 context silently; say it instead.
+            raise ValueError(f"tau: expected a batch of {context.start.shape[0]} trajectories (the context's), got "
+                             f"{tau.shape[0]}")
         if isinstance(t, int):
             t = torch.full((tau.shape[0],), t, device=tau.device, dtype=torch.long)
         if context.network_context is not None:

@@ -99,3 +99,13 @@ def test_training_still_takes_the_gradient_through_the_context(make_policy):
     assert model.context_encoder.slot_embedding.grad.abs().sum() > 0
     assert all(attention.to_key_value.weight.grad.abs().sum() > 0
                for attention in [model.unet.mid_attention, *(layer[1] for layer in model.unet.down)])
+
+
+def test_a_trajectory_batch_other_than_the_contexts_is_refused_not_broadcast(make_policy):
+    model = make_policy().model
+    context = _context(model, 1, seed=3)
+    tau = torch.randn(4, model.config.horizon, model.config.pose_dim)
+    with torch.no_grad():
+        for given in (context, model.condition(context)):  # computed at every evaluation, or cached
+            with pytest.raises(ValueError, match=r"tau: expected a batch of 1 trajectories \(the context's\), got 4"):
+                model.eps(tau, 3, given)
