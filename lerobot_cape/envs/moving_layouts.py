@@ -388,11 +388,31 @@ def run_targets(env, seed: int, targets: np.ndarray | None) -> dict:
     return info
 
 
+def _swept_outcome(layout: Layout, split: str, episode: int, targets) -> str:
+    """`targets` played in `layout` with each moving obstacle replaced by its swept volume, standing still:
+    a collision there means the plan meets a place a moving obstacle ever is (geometry), so whether it
+    collides in the moving scene is a matter of timing."""
+    import lerobot_cape.envs.panda_clutter_env as panda_clutter_env
+
+    static = dataclasses.replace(layout, obstacles=tuple(layout.obstacles) + tuple(m.swept() for m in layout.moving),
+                                 moving=())
+    shipped = panda_clutter_env.get_layout
+    panda_clutter_env.get_layout = lambda *args, **kwargs: static
+    env = panda_clutter_env.PandaClutterEnv(MOVING_SCENES[layout.scene].static_scene, "full", layout_split=split)
+    try:
+        return run_targets(env, episode, targets)["outcome"]
+    finally:
+        env.close()
+        panda_clutter_env.get_layout = shipped
+
+
 def check_episodes(scene: str, split: str, episodes: range = range(N_EPISODES), layout: Layout | None = None,
-                   plans: list | None = None) -> list[dict]:
+                   plans: list | None = None, swept: bool = False) -> list[dict]:
     """Per episode: the oracle's outcome, and OMPL (true geometry)'s planned once on the obstacles' t = 0
-    positions and executed without re-planning (the difficulty check). `layout` (with its oracle `plans`
-    per initial pose): play that layout instead of the shipped one (while generating)."""
+    positions and executed without re-planning (the difficulty check); with `swept`, also that plan
+    against the moving obstacles' swept volumes (`_swept_outcome`, the geometry-or-timing diagnosis).
+    `layout` (with its oracle `plans` per initial pose): play that layout instead of the shipped one (while
+    generating)."""
     import lerobot_cape.envs.panda_clutter_env as panda_clutter_env
     from lerobot_cape.evaluation.classical import true_geometry_waypoints
 
@@ -418,6 +438,8 @@ def check_episodes(scene: str, split: str, episodes: range = range(N_EPISODES), 
                 "oracle_plan_s": round(oracle_s, 3), "oracle_candidate": None if plan is None else plan.candidate,
                 "naive": naive["outcome"], "naive_planned": naive_targets is not None,
             })
+            if swept:
+                rows[-1]["naive_swept"] = _swept_outcome(layout, split, episode, naive_targets)
     finally:
         env.close()
         panda_clutter_env.get_layout = shipped
@@ -443,7 +465,7 @@ def _generate_job(job):
 
 def _check_job(job):
     scene, split, first = job
-    return check_episodes(scene, split, range(first, first + 5))
+    return check_episodes(scene, split, range(first, first + 5), swept=True)
 
 
 def main(argv: list[str] | None = None) -> None:

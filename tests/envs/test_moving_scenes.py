@@ -283,3 +283,17 @@ def test_the_depth_processor_step_drops_voxels_no_frame_saw_within_its_window():
 
     kept, windowed = points_after(), points_after(voxel_max_age_s=0.15)
     assert windowed > 0 and kept > windowed  # the left half, last seen 0.2 s before, is gone
+
+
+def test_the_difficulty_check_tells_geometry_from_timing_with_the_swept_volumes_replay():
+    from lerobot_cape.envs.moving_layouts import check_episodes
+
+    # Crossing eval episodes 0, 2 and 3: a collision, a plan clear of every place the movers ever are, and
+    # a plan through a lane that the obstacle happens not to be on when the arm passes.
+    rows = check_episodes("crossing", "eval", range(4), swept=True)
+    assert [(r["naive"], r["naive_swept"]) for r in rows if r["episode"] != 1] == [
+        ("collision", "collision"), ("success", "success"), ("success", "collision")]
+    # A collision in the moving scene is a contact with a place a mover ever is (or the clutter), so the
+    # replay against the standing swept volumes collides too.
+    assert all(r["naive_swept"] == "collision" for r in rows if r["naive"] == "collision")
+    assert all(r["oracle"] == "success" for r in rows)
