@@ -78,6 +78,14 @@ METHODS: dict[str, dict] = {
 }
 
 
+# The real-time table's anchor on the moving scenes: OMPL planning in space and time with the obstacles' motion
+# known (`classical.OmplOraclePolicy`), as OMPL (true geometry) is on the static scenes. Its schedule is timed
+# from t = 0, so it runs without latency. Not a Table I row: on a static scene it is OMPL (true geometry).
+ORACLE = "OMPL oracle"
+REALTIME_ANCHORS: dict[str, dict] = {ORACLE: {"planner": "ompl_oracle"}}
+ROWS: dict[str, dict] = {**METHODS, **REALTIME_ANCHORS}  # every row any study may name
+
+
 def inference_fields(config_class: type[PreTrainedConfig]) -> tuple[str, ...]:
     """The inference settings of a policy type: the fields it declares beyond its parent config, less
     those its checkpoint owns."""
@@ -105,7 +113,7 @@ def effective_settings(config: PreTrainedConfig) -> dict:
 def method_settings(method: str, task: str) -> dict:
     """A row's settings on one env task (every inference field it leaves out runs at the paper's default):
     the extended rows use the limited regime's geometry and no arm links on wrist tasks."""
-    settings = dict(METHODS[method])
+    settings = dict(ROWS[method])
     extended = all(settings.get(k) == v for k, v in EXTENDED_INFERENCE.items())
     if extended and task.endswith("_wrist"):
         settings.update(LIMITED_REGIME_INFERENCE)
@@ -130,6 +138,19 @@ TABLE_CELLS: tuple[Cell, ...] = (
     Cell("hard_full", "Env4: Hard", "Full"),
     Cell("medium_wrist", "Env3: Medium", "Limited"),
 )
+
+# The real-time table's columns (issue 21): the static scenes where the rows still differ and the moving ones,
+# under both observation regimes.
+REALTIME_CELLS: tuple[Cell, ...] = (
+    Cell("medium_full", "Env3: Medium", "Full"),
+    Cell("hard_full", "Env4: Hard", "Full"),
+    Cell("crossing_full", "Crossing", "Full"),
+    Cell("late_full", "Late", "Full"),
+    Cell("medium_wrist", "Env3: Medium", "Limited"),
+    Cell("crossing_wrist", "Crossing", "Limited"),
+    Cell("late_wrist", "Late", "Limited"),
+)
+MOVING_TASKS: tuple[str, ...] = ("crossing_full", "late_full", "crossing_wrist", "late_wrist")
 
 # The paper's Table I, SR/CR/NCR per cell in TABLE_CELLS order, and refinement frequency (Hz).
 PAPER_TABLE: dict[str, dict] = {

@@ -292,7 +292,7 @@ class RealTimeEpisode:
     def record_fields(self, settings: LatencySettings) -> dict:
         """The latency fields of an episode record (`runner.EpisodeRecord`)."""
         return {"latency_mode": settings.mode, "latency_s": [c.latency_s for c in self.calls],
-                "mean_latency_s": self.mean_latency_s, "held_s": self.held_s}
+                "mean_latency_s": self.mean_latency_s, "held_s": self.held_s, "latency_periods": settings.periods}
 
 
 def replan_interval(policy) -> int | None:

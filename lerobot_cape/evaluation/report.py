@@ -14,7 +14,14 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_cape.envs.metrics import outcome_rates
-from lerobot_cape.evaluation.methods import METHODS, PAPER_TABLE, TABLE_CELLS
+from lerobot_cape.evaluation.methods import (
+    METHODS,
+    MOVING_TASKS,
+    PAPER_TABLE,
+    REALTIME_CELLS,
+    ROWS,
+    TABLE_CELLS,
+)
 
 PLAN_TIMING = ("first_plan_ms", "replan_ms", "replan_median_ms", "plans_per_episode")
 
@@ -67,7 +74,10 @@ def group(records: list[dict], study: str) -> dict[tuple, list[dict]]:
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for r in records:
         if r["study"] == study:
-            settings = tuple(sorted((k, v) for k, v in r["overrides"].items() if k != "planner"))
+            settings = {k: v for k, v in r["overrides"].items() if k != "planner"}
+            if r.get("latency_mode") is not None:  # the same settings with and without a latency are two groups
+                settings.update(latency_mode=r["latency_mode"], latency_periods=r.get("latency_periods"))
+            settings = tuple(sorted(settings.items()))
             groups[(r["method"], r["task"], settings)].append(r)
     return groups
 
@@ -358,6 +368,304 @@ def plot_sr_vs_lambda(records: list[dict], path: Path) -> bool:
     return True
 
 
+# --- Real time (issue 21): each row with and without its planning time, the forced-latency sweep, SR by the
+# obstacles' speed. Records come from `realtime.RealTimeExecutor` (latency_mode, latency_s, held_s, ...).
+
+REALTIME = "realtime"  # each row without latency and at its own modelled latency
+LATENCY_SWEEP = "latency_sweep"  # some rows at a latency forced to so many control periods
+# The moving scenes draw their obstacles' speeds from 0.1 - 0.3 m/s (`moving_layouts`): three equal bins over it.
+SPEED_EDGES: tuple[float, ...] = tuple(np.linspace(0.1, 0.3, 4).tolist())
+
+
+def _own_latency(record: dict) -> bool:
+    """The row's own planning time charged: modelled (or measured, where a run chose that), not forced."""
+    return record.get("latency_mode") not in (None, "fixed")
+
+
+def _mean(values: list[float]) -> float | None:
+    return float(np.mean(values)) if values else None
+
+
+def realtime_summary(records: list[dict]) -> dict:
+    """`summarise` plus what a latency changes: the mean planner call's latency (ms, over every call; None
+    without latency), the mean seconds per episode without a new target, and the median time to the goal."""
+    latencies = [t for r in records for t in (r.get("latency_s") or [])]
+    to_goal = [r["time_to_goal_s"] for r in records
+               if r["outcome"] == "success" and r.get("time_to_goal_s") is not None]
+    return {
+        **summarise(records),
+        "mean_latency_ms": 1000.0 * float(np.mean(latencies)) if latencies else None,
+        "held_s": _mean([r["held_s"] for r in records if r.get("held_s") is not None]),
+        "time_to_goal_median_s": float(np.median(to_goal)) if to_goal else None,
+    }
+
+
+def realtime_table(records: list[dict]) -> dict:
+    """{method: {task: {"none": summary, "own": summary}}} over REALTIME_CELLS, rows in ROWS order, only the
+    cells (and kinds) with records.
+
+    "none": the synchronous rollout: the realtime study's job or, on a static task that is also a Table I
+    cell, Table I's own job (the same episodes, run once). "own": the row's own latency. Only the rows the
+    realtime study ran, so a run of Table I alone has no real-time table.
+    """
+    rows = {r["method"] for r in records if r["study"] == REALTIME}
+    tasks = {c.task for c in REALTIME_CELLS}
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for r in records:
+        if r["method"] not in rows or r["task"] not in tasks or r["study"] not in (REALTIME, "table"):
+            continue
+        if r.get("latency_mode") is None:
+            groups[(r["method"], r["task"], "none", r["study"])].append(r)
+        elif r["study"] == REALTIME and _own_latency(r):
+            groups[(r["method"], r["task"], "own", REALTIME)].append(r)
+    table = {}
+    for method in ROWS:
+        cells = {}
+        for c in REALTIME_CELLS:
+            # The realtime study's own no-latency job if it ran one, else Table I's: never both, which would
+            # count the same seeds twice.
+            kinds = {"none": groups.get((method, c.task, "none", REALTIME))
+                     or groups.get((method, c.task, "none", "table")),
+                     "own": groups.get((method, c.task, "own", REALTIME))}
+            cell = {kind: realtime_summary(rs) for kind, rs in kinds.items() if rs}
+            if cell:
+                cells[c.task] = cell
+        if cells:
+            table[method] = cells
+    return table
+
+
+def _cells_header(cells, first: str = "Policy") -> list[str]:
+    return [f"| {first} | " + " | ".join(f"{c.title} ({c.regime})" for c in cells) + " |",
+            "|" + "---|" * (len(cells) + 1)]
+
+
+def _sr(summary: dict | None) -> str:
+    return "-" if summary is None else f"{summary['SR']:.2f}"
+
+
+def _number(value: float | None, digits: int) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def _timing(summary: dict | None) -> str:
+    if summary is None:
+        return "-"
+    return (f"{_number(summary['mean_latency_ms'], 0)} / {_number(summary['held_s'], 2)} / "
+            f"{_number(summary['time_to_goal_median_s'], 1)}")
+
+
+def realtime_markdown(table: dict) -> str:
+    """The real-time table: SR without latency next to SR at the row's own latency, then the outcomes and the
+    timing at its own latency, one column per REALTIME_CELLS cell."""
+    if not table:
+        return ""
+
+    def rows(cell_text, own_only: bool = False) -> list[str]:
+        # At own latency, only the rows that ran with one (not the OMPL oracle).
+        return [f"| {method} | " + " | ".join(cell_text(cells.get(c.task) or {}) for c in REALTIME_CELLS) + " |"
+                for method, cells in table.items()
+                if not own_only or any("own" in cell for cell in cells.values())]
+
+    def arrow(cell: dict) -> str:
+        return "-" if not cell else f"{_sr(cell.get('none'))} → {_sr(cell.get('own'))}"
+
+    episodes = sorted({s["episodes"] for cells in table.values() for cell in cells.values() for s in cell.values()})
+    return "\n".join([
+        "### SR: no latency → own modelled latency", "", *_cells_header(REALTIME_CELLS), *rows(arrow), "",
+        "### SR/CR/NCR at own latency", "", *_cells_header(REALTIME_CELLS), *rows(lambda c: _cell(c.get("own")), True), "",
+        "### Mean latency (ms) / held (s) / median time to goal (s), at own latency", "",
+        *_cells_header(REALTIME_CELLS), *rows(lambda c: _timing(c.get("own")), True), "",
+        f"No latency: the synchronous rollout (a static Table I cell shares Table I's episodes); own latency: each "
+        f"planner call's modelled time charged in simulated time, the arm holding or finishing the last plan "
+        f"meanwhile (\"held\": seconds per episode with no new target). The OMPL oracle plans against the "
+        f"obstacles' known motion from t = 0 and runs without latency. \"-\": not run. Episodes per cell: "
+        f"{', '.join(map(str, episodes))}.",
+    ])
+
+
+def _ordered_tasks(tasks) -> list[str]:
+    """REALTIME_CELLS' order, any other task after them."""
+    order = [c.task for c in REALTIME_CELLS]
+    return sorted(set(tasks), key=lambda t: (order.index(t) if t in order else len(order), t))
+
+
+def _task_title(task: str) -> str:
+    cell = next((c for c in REALTIME_CELLS if c.task == task), None)
+    return task if cell is None else f"{cell.title} ({cell.regime})"
+
+
+def _periods(value: float) -> str:
+    return f"{value:g}"  # the JSON key of a forced latency: "0", "1", "2.5"
+
+
+def latency_sweep_table(records: list[dict]) -> dict:
+    """{method: {task: {periods: summary}}}: the latency sweep's rows under a latency forced to so many control
+    periods (as text, JSON's keys, in increasing order); rows in ROWS order, tasks in REALTIME_CELLS'."""
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for r in records:
+        if r["study"] != LATENCY_SWEEP:
+            continue
+        if r.get("latency_mode") != "fixed" or r.get("latency_periods") is None:
+            raise ValueError(f"latency_mode, latency_periods: expected 'fixed' and a number of control periods in "
+                             f"study {LATENCY_SWEEP!r}, got {r.get('latency_mode')!r} and {r.get('latency_periods')!r} "
+                             f"({r['method']} on {r['task']}, seed {r['seed']})")
+        groups[(r["method"], r["task"], float(r["latency_periods"]))].append(r)
+    table = {}
+    for method in ROWS:
+        cells = {}
+        for task in _ordered_tasks(t for m, t, _ in groups if m == method):
+            periods = sorted(p for m, t, p in groups if (m, t) == (method, task))
+            cells[task] = {_periods(p): realtime_summary(groups[(method, task, p)]) for p in periods}
+        if cells:
+            table[method] = cells
+    return table
+
+
+def latency_sweep_markdown(table: dict) -> str:
+    """One table per task: a row per method, SR/CR/NCR per forced latency."""
+    if not table:
+        return ""
+    lines = []
+    for task in _ordered_tasks(t for cells in table.values() for t in cells):
+        periods = sorted({p for cells in table.values() for p in cells.get(task, {})}, key=float)
+        lines += [f"### {_task_title(task)}", "",
+                  "| Policy \\ latency (control periods) | " + " | ".join(periods) + " |",
+                  "|" + "---|" * (len(periods) + 1)]
+        for method, cells in table.items():
+            if task in cells:
+                lines.append(f"| {method} | " + " | ".join(_cell(cells[task].get(p)) for p in periods) + " |")
+        lines.append("")
+    lines.append("Values are SR/CR/NCR with every planner call's latency forced to that many control periods, "
+                 "the arm holding or finishing the last plan meanwhile.")
+    return "\n".join(lines)
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    _pyplot().close(fig)
+
+
+def plot_sr_vs_latency(records: list[dict], path: Path) -> bool:
+    """SR against the forced latency, a subplot per task and a line per method; False (no file) without
+    latency sweep records."""
+    table = latency_sweep_table(records)
+    if not table:
+        return False
+    plt = _pyplot()
+    tasks = _ordered_tasks(t for cells in table.values() for t in cells)
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
+    for ax, task in zip(axes[0], tasks, strict=True):
+        for method, cells in table.items():
+            if task in cells:
+                points = sorted((float(p), s["SR"]) for p, s in cells[task].items())
+                ax.plot(*zip(*points, strict=True), marker="o", label=method)
+        ax.set(xlabel="forced latency (control periods)", ylabel="success rate", ylim=(0, 1.02),
+               title=_task_title(task))
+        ax.grid(alpha=0.3)
+        ax.legend()
+    _save(fig, path)
+    return True
+
+
+def speed_bin(speed: float) -> int:
+    """Which SPEED_EDGES bin a speed falls in (each closed on the left, the last on both sides); a speed
+    beyond the range counts in the end bin."""
+    return int(np.clip(np.searchsorted(SPEED_EDGES, speed, side="right") - 1, 0, len(SPEED_EDGES) - 2))
+
+
+def speed_table(records: list[dict]) -> dict:
+    """{method: {task: [{"low", "high", "episodes", "SR"} per bin]}}: SR by each episode's fastest obstacle,
+    at the row's own latency on the moving scenes (SR None in an empty bin)."""
+    groups: dict[tuple, list[list[dict]]] = defaultdict(lambda: [[] for _ in SPEED_EDGES[1:]])
+    for r in records:
+        if r["study"] == REALTIME and r["task"] in MOVING_TASKS and _own_latency(r) and r.get("obstacle_speeds"):
+            groups[(r["method"], r["task"])][speed_bin(max(r["obstacle_speeds"]))].append(r)
+    table = {}
+    for method in ROWS:
+        tasks = [t for t in MOVING_TASKS if (method, t) in groups]
+        if tasks:
+            table[method] = {t: [{"low": low, "high": high, "episodes": len(rs),
+                                  "SR": outcome_rates(rs)["SR"] if rs else None}
+                                 for low, high, rs in zip(SPEED_EDGES[:-1], SPEED_EDGES[1:], groups[(method, t)],
+                                                          strict=True)]
+                             for t in tasks}
+    return table
+
+
+def speed_markdown(table: dict) -> str:
+    """The numbers of the SR-vs-speed figure, with each bin's episode count."""
+    if not table:
+        return ""
+    bins = next(iter(next(iter(table.values())).values()))
+    lines = ["| Policy | Task | " + " | ".join(f"{b['low']:.2f}-{b['high']:.2f} m/s" for b in bins) + " |",
+             "|" + "---|" * (len(bins) + 2)]
+    for method, cells in table.items():
+        for task, row in cells.items():
+            lines.append(f"| {method} | {_task_title(task)} | "
+                         + " | ".join(f"{_sr(b if b['episodes'] else None)} (n={b['episodes']})" for b in row) + " |")
+    lines.append("")
+    lines.append("SR at each row's own latency, by the speed of the episode's fastest moving obstacle; n: episodes.")
+    return "\n".join(lines)
+
+
+def plot_sr_vs_obstacle_speed(records: list[dict], path: Path) -> bool:
+    """SR against the fastest obstacle's speed at each row's own latency, a subplot per moving task and a line
+    per method; False (no file) without such records."""
+    table = speed_table(records)
+    if not table:
+        return False
+    plt = _pyplot()
+    tasks = [t for t in MOVING_TASKS if any(t in cells for cells in table.values())]
+    fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 4), squeeze=False)
+    for ax, task in zip(axes[0], tasks, strict=True):
+        for method, cells in table.items():
+            points = [((b["low"] + b["high"]) / 2, b["SR"]) for b in cells.get(task, []) if b["SR"] is not None]
+            if points:
+                ax.plot(*zip(*points, strict=True), marker="o", label=method)
+        ax.set(xlabel="fastest obstacle speed (m/s)", ylabel="success rate", ylim=(0, 1.02),
+               xlim=(SPEED_EDGES[0], SPEED_EDGES[-1]), title=_task_title(task))
+        ax.grid(alpha=0.3)
+        ax.legend()
+    _save(fig, path)
+    return True
+
+
+def realtime_results(records: list[dict]) -> dict:
+    """What results.json keeps of the real-time studies (empty where a run has none)."""
+    return {"realtime": realtime_table(records), "latency_sweep": latency_sweep_table(records),
+            "speed": speed_table(records)}
+
+
+def realtime_sections(results: dict) -> list[str]:
+    """The real-time tables as Markdown lines, each section opened by a blank line, from `realtime_results`'
+    output or a results.json (where a run without these studies has none)."""
+    sections = [("## Real time", realtime_markdown(results.get("realtime") or {})),
+                ("## Latency sweep", latency_sweep_markdown(results.get("latency_sweep") or {})),
+                ("## SR vs obstacle speed", speed_markdown(results.get("speed") or {}))]
+    return [line for title, body in sections if body for line in ("", title, "", body)]
+
+
+def realtime_videos(results_dir: Path, job_names: Iterable[str] | None = None) -> list[str]:
+    """The real-time study's videos (`<job>-seed<seed>-<outcome>.mp4`), relative to the results folder; with
+    `job_names`, only those jobs' (an earlier run's videos stay in the folder)."""
+    videos = sorted((results_dir / "videos").glob(f"{REALTIME}-*.mp4"))
+    if job_names is not None:
+        names = set(job_names)
+        videos = [v for v in videos if v.name.rsplit("-seed", 1)[0] in names]
+    return [f"videos/{v.name}" for v in videos]
+
+
 def _footprint(obstacle: dict, sides: int = 24) -> np.ndarray:
     """The obstacle's outline on the table, (k, 2): a yawed rectangle or a circle."""
     x, y, _ = obstacle["position"]
@@ -452,6 +760,8 @@ def results_document(results: dict, source: str) -> str:
     sweeps = results.get("sweeps") or {}
     cells = [cell for row in results["table_one"].values() for cell in row["cells"].values()]
     cells += [cell for sweep in sweeps.values() for point in sweep["points"] for cell in point["cells"].values()]
+    for study in ("realtime", "latency_sweep"):  # {method: {task: {kind or periods: summary}}}
+        cells += [s for row in (results.get(study) or {}).values() for cell in row.values() for s in cell.values()]
     seeds = sorted({seed for cell in cells for seed in cell["seeds"]})
     facts = [
         f"- Command: `{run.get('command', '?')}` (config `{run.get('config', '?')}`), "
@@ -466,7 +776,8 @@ def results_document(results: dict, source: str) -> str:
         "# Results of one run of the main job", "",
         f"Generated by `cape-report {source}` from that run's results.json; do not edit by hand.", "",
         *facts, "", *(table_sections(results["table_one"]) if results["table_one"] else []),
-        *(["## Validation sweeps", "", sweeps_markdown(sweeps)] if sweeps else []), ""])
+        *(["## Validation sweeps", "", sweeps_markdown(sweeps)] if sweeps else []),
+        *realtime_sections(results)[0 if results["table_one"] or sweeps else 1:], ""])
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -520,9 +831,18 @@ def write_report(results_dir: Path, run_info: dict, job_names: Iterable[str] | N
     sweeps = sweep_summaries(records, run_info.get("settings", {}).get("sweeps"))
     if sweeps:
         markdown += ["", "## Validation sweeps", "", sweeps_markdown(sweeps)]
+    realtime = realtime_results(records)
+    markdown += realtime_sections(realtime)
+    videos = realtime_videos(results_dir, job_names)
+    if videos:
+        markdown += ["", "## Real-time videos", "", *(f"- [{Path(v).name}]({v})" for v in videos)]
     plots = []
     if plot_sr_vs_lambda(records, results_dir / "sr_vs_lambda.png"):
         plots.append("sr_vs_lambda.png")
+    for name, plot in (("sr_vs_latency.png", plot_sr_vs_latency),
+                       ("sr_vs_obstacle_speed.png", plot_sr_vs_obstacle_speed)):
+        if plot(records, results_dir / name):
+            plots.append(name)
     if figure:
         name = f"trajectories_{figure['task']}.png"
         if plot_trajectories_3d(records, results_dir / name, figure["task"], figure["seed"]):
@@ -533,8 +853,8 @@ def write_report(results_dir: Path, run_info: dict, job_names: Iterable[str] | N
     text = "\n".join(markdown) + "\n"
     (results_dir / "results.md").write_text(text)
     summaries = {study: {f"{m}|{t}|{dict(s)}": summarise(rs) for (m, t, s), rs in group(records, study).items()}
-                 for study in ("table", "lambda", "m_delta", "chi", "trajectories")}
+                 for study in ("table", "lambda", "m_delta", "chi", "trajectories", REALTIME, LATENCY_SWEEP)}
     (results_dir / "results.json").write_text(json.dumps(
-        {"run": run_info, "table_one": table, "studies": summaries, "sweeps": sweeps, "episodes": len(records)},
-        indent=2))
+        {"run": run_info, "table_one": table, "studies": summaries, "sweeps": sweeps, **realtime,
+         "episodes": len(records)}, indent=2))
     return text

@@ -42,6 +42,10 @@ from lerobot_cape.evaluation.classical import CLASSICAL_PLANNERS
 from lerobot_cape.evaluation.methods import (
     DIFFUSION_POLICY_PLANNERS,
     METHODS,
+    MOVING_TASKS,
+    ORACLE,
+    REALTIME_CELLS,
+    ROWS,
     TABLE_CELLS,
     Job,
     method_settings,
@@ -52,6 +56,13 @@ DATASET_REPO_ID = "local/cape_rrt"
 DP_DATASET_REPO_ID = "local/cape_rrt_dp"  # the same demonstrations, the goal as Diffusion Policy's env state
 FIGURE_AUTO = "auto"  # trajectory_figure.seed: chosen from Table I's outcomes by `choose_figure_episode`
 STAGE_TIMES = "stage_times.json"  # wall time of each stage, kept across resumed invocations
+# realtime.latency.calibration "auto": the run calibrates its own unit costs (`calibrate_latency_stage`) into
+# this file under --out, once, after the trainings, so the modelled latencies are this machine's and this
+# network's; a rerun into the same folder reuses it (its tables stay identical).
+AUTO_CALIBRATION = "auto"
+CALIBRATION_FILE = "latency_calibration.json"
+# Studies whose jobs carry their own latency (possibly none); the config's top-level `latency` is the others'.
+REALTIME_STUDIES = ("realtime", "latency_sweep")
 
 
 def resolve_config(config: str | Path) -> Path:
@@ -73,7 +84,7 @@ def spread_episodes(count: int) -> tuple[int, ...]:
     return tuple(5 * ((i * 20) // count) + i % 5 for i in range(count))
 
 
-def plan_jobs(config: dict) -> list[Job]:
+def plan_jobs(config: dict, out: Path | None = None) -> list[Job]:
     """Every evaluation job the config asks for; identical episodes for every method of a study.
 
     `config["inference"]` (optional) holds policy settings every job shares, e.g. the guidance space and
@@ -82,19 +93,38 @@ def plan_jobs(config: dict) -> list[Job]:
     reads Table I's outcomes).
     `config["latency"]` (optional; none: the synchronous rollout, which charges no planning time) charges
     every job's planning time in simulated time (`realtime.LatencySettings`: {"mode": "fixed", "periods": 2},
-    {"mode": "modelled", "calibration": "<cape-calibrate-latency file>"} or {"mode": "measured"}).
+    {"mode": "modelled", "calibration": "<cape-calibrate-latency file>"} or {"mode": "measured"}) except
+    the real-time studies' (`config["realtime"]`, `_realtime_jobs`), which set their own; their calibration
+    "auto" is `out`/latency_calibration.json, checked once the run has made it (`require_latency_costs`).
     """
     inference = config.get("inference", {})
     latency = config.get("latency") or {}
+    study_jobs = _study_jobs(config, out)
     if latency:
-        from lerobot_cape.evaluation.realtime import LatencySettings
-
         # A bad field, or a calibration without some row's unit costs, fails before any job runs.
-        LatencySettings.from_config(latency).require_planners(job.overrides.get("planner") for job in _study_jobs(config))
-    return [dataclasses.replace(job, inference=dict(inference), latency=dict(latency)) for job in _study_jobs(config)]
+        require_latency_costs(latency, [j for j in study_jobs if j.study not in REALTIME_STUDIES])
+    jobs = [dataclasses.replace(job, inference=dict(inference),
+                                latency=dict(job.latency if job.study in REALTIME_STUDIES else latency))
+            for job in study_jobs]
+    for settings in {json.dumps(j.latency, sort_keys=True) for j in jobs if j.study in REALTIME_STUDIES and j.latency}:
+        settings = json.loads(settings)
+        if settings.get("calibration") is None or Path(settings["calibration"]).exists():
+            require_latency_costs(settings, [j for j in jobs if j.latency == settings])
+    # A real-time job identical to another study's (Table I's no-latency cells) runs once, as that one.
+    unique = {}
+    for job in jobs:
+        unique.setdefault(job.name, job)
+    return list(unique.values())
 
 
-def _study_jobs(config: dict) -> list[Job]:
+def require_latency_costs(latency: dict, jobs: list[Job]) -> None:
+    """Refuses a bad `latency` setting, or a calibration without the unit costs of some job's planner."""
+    from lerobot_cape.evaluation.realtime import LatencySettings
+
+    LatencySettings.from_config(latency).require_planners(job.overrides.get("planner") for job in jobs)
+
+
+def _study_jobs(config: dict, out: Path | None = None) -> list[Job]:
     jobs = []
     table = config.get("table")  # a sweep config has none
     if table:
@@ -106,6 +136,7 @@ def _study_jobs(config: dict) -> list[Job]:
                 jobs.append(Job(method, cell.task, table_episodes, method_settings(method, cell.task), "table",
                                 videos=table.get("videos", 0)))
     jobs += _sweep_jobs(config)
+    jobs += _realtime_jobs(config, out)
     sweeps = config.get("ablations", {})
     if "lambda" in sweeps:
         sweep = sweeps["lambda"]
@@ -192,6 +223,112 @@ def _sweep_jobs(config: dict) -> list[Job]:
     return jobs
 
 
+REALTIME_KEYS = ("tasks", "methods", "episodes", "latency", "videos", "latency_sweep", "calibration")
+
+
+def _realtime_jobs(config: dict, out: Path | None) -> list[Job]:
+    """The real-time study (issue 21): every row on every real-time cell with no latency and at its own
+    latency (`realtime.latency`, by default modelled at this run's calibration), the oracle without latency on
+    the moving scenes, one video per row on `videos.task`; and the latency sweep, every row but the oracle at
+    each forced latency (control periods) on its tasks. A static cell's no-latency job that Table I also runs
+    (same row, task and episodes) is Table I's job, run once."""
+    realtime = config.get("realtime")
+    if not realtime:
+        return []
+    unknown = sorted(set(realtime) - set(REALTIME_KEYS))
+    if unknown:
+        raise ValueError(f"realtime: expected keys among {list(REALTIME_KEYS)}, got {unknown}")
+    cells = [c.task for c in REALTIME_CELLS]
+    tasks = realtime.get("tasks", cells)
+    methods = realtime.get("methods", list(ROWS))
+    bad_tasks, bad_methods = [t for t in tasks if t not in cells], [m for m in methods if m not in ROWS]
+    if not tasks or bad_tasks:
+        raise ValueError(f"realtime.tasks: expected real-time cells among {cells}, got {tasks!r}")
+    if not methods or bad_methods:
+        raise ValueError(f"realtime.methods: expected rows among {list(ROWS)}, got {methods!r}")
+    latency = _resolve_calibration(dict(realtime.get("latency", {"mode": "modelled", "calibration": AUTO_CALIBRATION})),
+                                   out)
+    video_task = (realtime.get("videos") or {}).get("task")
+    if video_task is not None and video_task not in tasks:
+        raise ValueError(f"realtime.videos.task: expected one of realtime.tasks {tasks}, got {video_task!r}")
+    table = config.get("table") or {}
+    table_episodes = spread_episodes(table["episodes"]) if table else None
+    episodes = spread_episodes(realtime.get("episodes", 100))
+    jobs = []
+    for task in tasks:
+        for method in methods:
+            if method == ORACLE and task not in MOVING_TASKS:
+                continue  # on a static scene the oracle is OMPL (true geometry)
+            settings = method_settings(method, task)
+            # The oracle's space-time schedule is timed from t = 0: it runs only without latency.
+            video = int(task == video_task)
+            shared = (episodes == table_episodes and task in table.get("tasks", [c.task for c in TABLE_CELLS])
+                      and method in table.get("methods", list(METHODS)))
+            jobs.append(Job(method, task, episodes, settings, "table" if shared else "realtime",
+                            videos=video if method == ORACLE else 0))
+            if method != ORACLE:
+                jobs.append(Job(method, task, episodes, settings, "realtime", videos=video, latency=latency))
+    sweep = realtime.get("latency_sweep")
+    if sweep:
+        periods = sweep.get("periods", [0, 1, 2, 4, 8])
+        sweep_tasks = sweep.get("tasks", [t for t in tasks if t in MOVING_TASKS])
+        if not sweep_tasks or any(t not in cells for t in sweep_tasks):
+            raise ValueError(f"realtime.latency_sweep.tasks: expected real-time cells among {cells}, got {sweep_tasks!r}")
+        sweep_methods = sweep.get("methods", [m for m in methods if m != ORACLE])
+        if ORACLE in sweep_methods or any(m not in ROWS for m in sweep_methods):
+            raise ValueError(f"realtime.latency_sweep.methods: expected rows among {list(METHODS)} (the oracle "
+                             f"runs without latency), got {sweep_methods!r}")
+        for task in sweep_tasks:
+            for method in sweep_methods:
+                for p in periods:
+                    jobs.append(Job(method, task, spread_episodes(sweep.get("episodes", 20)),
+                                    method_settings(method, task), "latency_sweep",
+                                    latency={"mode": "fixed", "periods": p}))
+    return jobs
+
+
+def _resolve_calibration(latency: dict, out: Path | None) -> dict:
+    """`latency` with calibration "auto" replaced by this run's file (under `out`)."""
+    if latency.get("calibration") == AUTO_CALIBRATION:
+        latency["calibration"] = str((out or Path(".")) / CALIBRATION_FILE)
+    return latency
+
+
+def calibrate_latency_stage(config: dict, out: Path, jobs: list[Job], policy_path: Path | None,
+                            dp_paths: dict) -> tuple[Path | None, bool]:
+    """`out`/latency_calibration.json, made by cape-calibrate-latency on this run's checkpoints when a job's
+    latency asks for it (calibration "auto") and it does not exist yet; on validation layouts (it times
+    planning work, and chooses nothing the evaluation layouts may see); and whether it was made now. None when
+    no job asks."""
+    path = out / CALIBRATION_FILE
+    wanted = [j for j in jobs if j.latency.get("calibration") == str(path)]
+    if not wanted:
+        return None, False
+    if path.exists():
+        print(f"[calibrate] reusing {path}")
+        return path, False
+    calibration = config.get("realtime", {}).get("calibration", {})
+    rows = list(dict.fromkeys(j.method for j in wanted))
+    if policy_path is None and any(METHODS[m]["planner"] not in CLASSICAL_PLANNERS + tuple(DIFFUSION_POLICY_PLANNERS)
+                                   for m in rows):
+        raise SystemExit("[calibrate] the real-time jobs need a cape checkpoint to calibrate on, got none")
+    dp_path = dp_paths.get(None)
+    if dp_path is None:
+        rows = [m for m in rows if METHODS[m]["planner"] not in DIFFUSION_POLICY_PLANNERS]
+    command = [sys.executable, "-m", "lerobot_cape.evaluation.calibrate_latency",
+               "--policy-path", str(policy_path), "--methods", ",".join(rows),
+               "--task", calibration.get("task", "medium_full"), "--episodes", str(calibration.get("episodes", 3)),
+               "--out", str(path)]
+    if dp_path is not None:
+        command += ["--dp-policy-path", str(dp_path)]
+    env = config.get("env", {})
+    for key in ("max_episode_steps", "point_cloud_size"):
+        if key in env:
+            command += [f"--{key.replace('_', '-')}", str(env[key])]
+    _run(command, out / "calibrate_latency.log", extra_env={"CAPE_LAYOUT_SPLIT": "validation"})
+    return path, True
+
+
 def figure_jobs(config: dict, seed: int) -> list[Job]:
     """The 3-D figure's two episodes (CAPE and MPD, every plan recorded) on benchmark episode `seed`."""
     task, inference = config["trajectory_figure"]["task"], config.get("inference", {})
@@ -222,12 +359,12 @@ def choose_figure_episode(records: list[dict], task: str) -> tuple[int, str]:
     return seeds[0], "the first episode (CAPE succeeded in none)"
 
 
-def _run(command: list[str], log_path: Path) -> None:
+def _run(command: list[str], log_path: Path, extra_env: dict | None = None) -> None:
     """Runs a stage's command, echoing its output live and keeping a log."""
     print("$ " + " ".join(command), flush=True)
     # One torch thread: on two cores a second thread slows the small network down (measured), and the
     # data-loading worker needs the other core.
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", **(extra_env or {})}
     with log_path.open("w") as log:
         process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
                                    env=env)
@@ -273,16 +410,43 @@ def checkpoint_inference(config: dict) -> dict:
     return {**config.get("inference", {}), **METHODS["CAPE"]}
 
 
+def trained_steps(train_dir: Path) -> int | None:
+    """The step of the last checkpoint `lerobot-train` saved under `train_dir` (None: none saved)."""
+    state = train_dir / "checkpoints" / "last" / "training_state" / "training_step.json"
+    return int(json.loads(state.read_text())["step"]) if state.exists() else None
+
+
+def resume_training(train_dir: Path, steps: int, log_path: Path, stage: str, dataset_root: Path) -> bool:
+    """Resumes an interrupted training from its last checkpoint (`lerobot-train --resume=true`, whose data order
+    and random state continue where they stopped); False when there is nothing to resume, after moving aside a
+    folder without a checkpoint (lerobot-train refuses an existing output dir)."""
+    done = trained_steps(train_dir)
+    if done is None:
+        if train_dir.exists():
+            shutil.move(train_dir, train_dir.with_name(f"{train_dir.name}.interrupted.{int(time.time())}"))
+        return False
+    if done > steps:
+        raise SystemExit(f"{train_dir}: expected a training of at most {steps} steps to resume, got a checkpoint at "
+                         f"step {done} (another config's run; use another --out)")
+    print(f"{stage} resuming {train_dir} from step {done} of {steps}", flush=True)
+    saved = train_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    # The folders again: the saved config holds them as given, relative to where the run started.
+    _run([sys.executable, "-m", "lerobot.scripts.lerobot_train", f"--config_path={saved}", "--resume=true",
+          f"--steps={steps}", f"--output_dir={train_dir}", f"--dataset.root={dataset_root}"],
+         log_path.with_name(f"{log_path.stem}.resumed.{done}.log"))
+    return True
+
+
 def train(config: dict, out: Path, dataset_root: Path) -> tuple[Path, bool]:
     """The checkpoint `lerobot-train` leaves under `out/train`, and whether it was trained now."""
     train_dir = out / "train"
     checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
-    if checkpoint.exists():
+    t = config["train"]
+    if trained_steps(train_dir) == t["steps"]:
         print(f"[train] reusing {checkpoint}")
         return checkpoint, False
-    if train_dir.exists():  # an interrupted run: lerobot-train refuses an existing output dir
-        shutil.move(train_dir, out / f"train.interrupted.{int(time.time())}")
-    t = config["train"]
+    if resume_training(train_dir, t["steps"], out / "train.log", "[train]", dataset_root):
+        return checkpoint, True
     flags = [f"--{k}={v}" for k, v in t.get("policy", {}).items()]
     flags += [f"--policy.{k}={str(v).lower() if isinstance(v, bool) else v}"
               for k, v in checkpoint_inference(config).items()]
@@ -290,7 +454,7 @@ def train(config: dict, out: Path, dataset_root: Path) -> tuple[Path, bool]:
     _run([sys.executable, "-m", "lerobot.scripts.lerobot_train", "--policy.type=cape", "--policy.device=cpu", "--policy.push_to_hub=false",
           f"--dataset.repo_id={DATASET_REPO_ID}", f"--dataset.root={dataset_root}", f"--steps={t['steps']}",
           f"--batch_size={t['batch_size']}", f"--seed={t['seed']}", f"--num_workers={t.get('num_workers', 1)}",
-          "--wandb.enable=false", f"--log_freq={t.get('log_freq', 100)}", f"--save_freq={t['steps']}",
+          "--wandb.enable=false", f"--log_freq={t.get('log_freq', 100)}", f"--save_freq={t.get('save_freq', t['steps'])}",
           f"--output_dir={train_dir}", *flags], out / "train.log")
     return checkpoint, True
 
@@ -371,8 +535,11 @@ def train_dp(config: dict, out: Path, dataset_root: Path, chunk: tuple[int, int]
         return guided, False
     dp_dataset = _dp_dataset(out, dataset_root)
     train_dir = out / f"train_dp{suffix}"
-    if train_dir.exists():  # an interrupted run: lerobot-train refuses an existing output dir
-        shutil.move(train_dir, out / f"train_dp{suffix}.interrupted.{int(time.time())}")
+    checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
+    if trained_steps(train_dir) == config["train_dp"]["steps"] or resume_training(
+            train_dir, config["train_dp"]["steps"], out / f"train_dp{suffix}.log", f"[train_dp{suffix}]", dp_dataset):
+        write_guided_checkpoint(checkpoint, guided)
+        return guided, True
     train_config = out / f"train_dp{suffix}.json"
     settings = {**config["train_dp"], "dataset": {"repo_id": DP_DATASET_REPO_ID}}
     if suffix:
@@ -547,6 +714,9 @@ def main(argv: list[str] | None = None) -> None:
                         help="with --policy-path: the DP rows' checkpoint (type diffusion or cape_dp_guidance); "
                              "without it they are left out; a sweep's other (horizon, n_action_steps) are trained")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    parser.add_argument("--train-only", action="store_true",
+                        help="make the data and train the checkpoints the config's jobs need, then stop (e.g. the "
+                             "full run's, before the baseline sweeps that choose its rows)")
     args = parser.parse_args(argv)
     config_path = resolve_config("reproduce_full" if args.full else args.config)
     config = json.loads(config_path.read_text())
@@ -561,10 +731,21 @@ def main(argv: list[str] | None = None) -> None:
 
     clock = StageClock(args.out)
     started = time.perf_counter()
-    jobs = plan_jobs(config)  # a bad config fails here, before any training
+    jobs = plan_jobs(config, args.out)  # a bad config fails here, before any training
     figure = config.get("trajectory_figure")
     policy_path, dp_paths, jobs = prepare_checkpoints(config, args.out, jobs, clock, args.policy_path,
                                                       args.dp_policy_path, figure=bool(figure))
+    if args.train_only:
+        print(f"[cape-reproduce] --train-only: checkpoints in {args.out.resolve()}: {policy_path}, "
+              f"{', '.join(str(p) for p in dict.fromkeys(dp_paths.values()))}", flush=True)
+        return
+    stage_started = time.perf_counter()
+    calibration, calibrated = calibrate_latency_stage(config, args.out, jobs, policy_path, dp_paths)
+    if calibrated:
+        clock.record("calibrate_s", stage_started)
+    if calibration is not None:
+        auto = [j for j in jobs if j.latency.get("calibration") == str(calibration)]
+        require_latency_costs(auto[0].latency, auto)  # the calibration has every row's unit costs
     stage_started = time.perf_counter()
     evaluate(jobs, config, args.out, policy_path, args.workers, dp_paths)
     # This run's jobs only: the folder may keep an earlier run's files with other settings (to resume them).
@@ -586,7 +767,7 @@ def main(argv: list[str] | None = None) -> None:
 
     # With --policy-path nothing of the table's was trained; a sweep's DP trainings (and their data) may have been.
     stages = {k: v for k, v in clock.times.items()
-              if not args.policy_path or k in ("eval_s", "data_s") or k.startswith("train_dp")}
+              if not args.policy_path or k in ("eval_s", "data_s", "calibrate_s") or k.startswith("train_dp")}
     run_info = {
         "command": " ".join(["cape-reproduce", *(argv if argv is not None else sys.argv[1:])]),
         "config": config_path.name,
@@ -603,10 +784,13 @@ def main(argv: list[str] | None = None) -> None:
         "wall_time_s": round(sum(stages.values()), 1),
         "this_invocation_s": round(time.perf_counter() - started, 1),
     }
-    if config.get("latency"):
-        from lerobot_cape.evaluation.realtime import LatencySettings
+    from lerobot_cape.evaluation.realtime import LatencySettings
 
+    if config.get("latency"):
         run_info["latency"] = LatencySettings.from_config(config["latency"]).describe()  # the calibration used
+    realtime_latency = next((j.latency for j in jobs if j.study == "realtime" and j.latency), None)
+    if realtime_latency:
+        run_info["realtime_latency"] = LatencySettings.from_config(realtime_latency).describe()
     if figure:
         run_info["trajectory_figure"] = {"task": figure["task"], "seed": figure_seed}
     print(write_report(args.out, run_info, job_names))

@@ -73,6 +73,8 @@ class EpisodeRecord(EpisodeMetrics):
     latency_s: list[float] | None = None  # each planner call's latency, simulated seconds
     mean_latency_s: float | None = None
     held_s: float | None = None  # simulated seconds without a new target (before the first plan, past a plan's end)
+    latency_periods: float | None = None  # the forced latency in control periods (mode "fixed")
+    obstacle_speeds: list[float] | None = None  # m/s of each moving obstacle (None on a static scene)
 
 
 def load_policy(policy_path: str | Path, env_cfg, overrides: dict):
@@ -209,9 +211,11 @@ class _EpisodeObserver:
         self.policy, self.render, self.record_plans = policy, render, record_plans
         self.frames, self.plans = [], []
         self.cloud, self.obstacles, self.started = None, None, None
+        self.obstacle_speeds = None
 
     def on_reset(self, env, observation, info) -> None:
         layout = env.call("layout")[0]
+        self.obstacle_speeds = [float(m.speed) for m in layout.moving] if layout.moving else None
         if hasattr(self.policy, "set_scene"):  # the true-geometry planner reads the layout; nothing else does
             self.policy.set_scene(layout, int(info["initial_pose"][0]))
         if self.record_plans:
@@ -268,6 +272,7 @@ def _run_episode(env, policy, preprocessor, postprocessor, env_preprocessor, env
                          if job.record_plans else None),
         obstacles=observer.obstacles,
         time_to_goal_s=metrics.steps * CONTROL_PERIOD if metrics.outcome == "success" else None,
+        obstacle_speeds=observer.obstacle_speeds,
         **latency,
     )
     return record, observer.frames

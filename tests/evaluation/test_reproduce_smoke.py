@@ -42,7 +42,8 @@ def test_every_method_ran_the_same_episodes_and_each_is_accounted_for(smoke_resu
         cell = row["cells"]["concept_full"]
         assert cell["episodes"] == episodes
         assert cell["SR"] + cell["CR"] + cell["NCR"] == pytest.approx(1.0)
-    assert results["episodes"] == episodes * len(METHODS) + 2  # + the trajectory figure's CAPE and MPD
+    # + the trajectory figure's CAPE and MPD, + the real-time study's
+    assert results["episodes"] == episodes * len(METHODS) + 2 + len(_realtime_records(smoke_results))
     lines = [json.loads(line) for path in (smoke_results / "episodes").glob("table-*.jsonl")
              for line in path.read_text().splitlines()]
     assert len(lines) == episodes * len(METHODS)
@@ -85,8 +86,9 @@ def test_refining_methods_report_a_refinement_frequency_and_mpd_does_not(smoke_r
 
 def test_a_video_is_written_per_requested_episode(smoke_results):
     videos = sorted((smoke_results / "videos").glob("*.mp4"))
-    # videos: 1 per method in the smoke config, and one per method of the trajectory figure
-    assert len(videos) == len(METHODS) + 2
+    # videos: 1 per method in the smoke config, one per method of the trajectory figure, and one per row of
+    # the real-time study (its own test)
+    assert len([v for v in videos if not v.name.startswith("realtime-")]) == len(METHODS) + 2
     assert all(v.stat().st_size > 1000 for v in videos)
 
 
@@ -111,9 +113,56 @@ def test_a_rerun_reuses_finished_stages_and_keeps_the_results(smoke_results):
     completed = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert completed.returncode == 0, completed.stderr[-4000:]
     assert "[data] reusing" in completed.stdout and "[train] reusing" in completed.stdout
+    assert "[calibrate] reusing" in completed.stdout
     assert {p.name: p.read_text() for p in (smoke_results / "episodes").glob("*.jsonl")} == before
     run_after = json.loads((smoke_results / "results.json").read_text())["run"]
     # the reused stages keep the times they took; the evaluation's time adds up over invocations
     assert (run_after["data_s"], run_after["train_s"]) == (run_before["data_s"], run_before["train_s"]) > (0, 0)
     assert run_after["eval_s"] >= run_before["eval_s"]
     assert run_after["this_invocation_s"] < run_before["this_invocation_s"]
+
+
+def _realtime_records(results: Path) -> list[dict]:
+    records = []
+    for path in sorted((results / "episodes").glob("*.jsonl")):
+        if path.name.startswith(("realtime-", "latency_sweep-")):
+            records += [json.loads(line) for line in path.read_text().splitlines()]
+    return records
+
+
+def test_the_real_time_study_charges_each_rows_modelled_latency_from_the_runs_own_calibration(smoke_results):
+    from lerobot_cape.evaluation.methods import ORACLE, ROWS
+
+    config = json.loads((CONFIG_DIR / "reproduce_smoke.json").read_text())["realtime"]
+    calibration = json.loads((smoke_results / "latency_calibration.json").read_text())
+    run = json.loads((smoke_results / "results.json").read_text())["run"]
+    assert run["realtime_latency"]["calibration_content"] == calibration and run["calibrate_s"] > 0
+    records = [r for r in _realtime_records(smoke_results) if r["study"] == "realtime"]
+    for method in ROWS:
+        mine = [r for r in records if r["method"] == method]
+        modes = sorted(str(r["latency_mode"]) for r in mine)
+        assert modes == (["None"] * 2 if method == ORACLE else ["None"] * 2 + ["modelled"] * 2), method
+        for r in mine:
+            assert r["task"] == "crossing_full" and all(0.1 <= s <= 0.3 for s in r["obstacle_speeds"])
+            if r["latency_mode"] == "modelled":
+                assert len(r["latency_s"]) >= 1 and r["held_s"] >= 0
+    cape = [r for r in records if r["method"] == "CAPE" and r["latency_mode"] == "modelled"]
+    assert all(r["mean_latency_s"] > 0 for r in cape)  # the network's passes cost time
+    sweep = [r for r in _realtime_records(smoke_results) if r["study"] == "latency_sweep"]
+    assert sorted((r["method"], r["latency_periods"]) for r in sweep) == sorted(
+        (m, float(p)) for m in config["latency_sweep"]["methods"] for p in config["latency_sweep"]["periods"])
+    assert all(r["latency_mode"] == "fixed" and r["mean_latency_s"] == pytest.approx(0.1 * r["latency_periods"])
+               for r in sweep)
+
+
+def test_the_real_time_report_has_its_tables_figures_and_one_video_per_row(smoke_results):
+    from lerobot_cape.evaluation.methods import ROWS
+
+    markdown = (smoke_results / "results.md").read_text()
+    for section in ("## Real time", "## Latency sweep", "## SR vs obstacle speed", "## Real-time videos"):
+        assert section in markdown
+    for name in ("sr_vs_latency.png", "sr_vs_obstacle_speed.png"):
+        assert (smoke_results / name).stat().st_size > 0
+    videos = sorted((smoke_results / "videos").glob("realtime-*.mp4"))
+    assert len(videos) == len(ROWS) and all(v.stat().st_size > 0 for v in videos)
+    assert all("crossing_full" in v.name for v in videos)

@@ -1,0 +1,97 @@
+"""An interrupted training resumes from its last checkpoint (`lerobot-train --resume=true`) instead of starting
+again (the main job's trainings take longer than a session), and ends close to where the uninterrupted one does.
+Not bit for bit: LeRobot restores the random state, then makes the data loader, whose creation takes a draw
+from torch's global generator, which CAPE's and Diffusion Policy's noise also come from."""
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+from safetensors.torch import load_file
+
+from lerobot_cape.evaluation.reproduce import make_data, resolve_config, train, train_dp, trained_steps
+
+pytestmark = pytest.mark.slow
+
+
+def _interrupt_at(train_dir: Path, step: int) -> None:
+    """The folder as a training killed after its checkpoint at `step` leaves it."""
+    checkpoints = train_dir / "checkpoints"
+    for saved in checkpoints.iterdir():
+        if saved.name != "last" and int(saved.name) > step:
+            shutil.rmtree(saved)
+    (checkpoints / "last").unlink()
+    os.symlink(f"{step:06d}", checkpoints / "last")
+
+
+def _weights(checkpoint: Path) -> dict:
+    return load_file(checkpoint / "model.safetensors")
+
+
+def _max_difference(a: dict, b: dict) -> float:
+    assert a.keys() == b.keys()
+    return max(float((a[k].float() - b[k].float()).abs().max()) for k in a)
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    config = json.loads(resolve_config("reproduce_smoke").read_text())
+    config["train"] = {**config["train"], "save_freq": 2}
+    config["train_dp"] = {**config["train_dp"], "save_freq": 2}
+    out = tmp_path_factory.mktemp("resume")
+    dataset_root, _ = make_data(config, out)
+    return config, out, dataset_root
+
+
+def test_an_interrupted_cape_training_resumes_and_ends_with_the_uninterrupted_weights(smoke, tmp_path):
+    config, out, dataset_root = smoke
+    checkpoint, trained = train(config, out, dataset_root)
+    assert trained and trained_steps(out / "train") == 4
+    uninterrupted = _weights(checkpoint)
+
+    shutil.copytree(out / "train", tmp_path / "train", symlinks=True)
+    _interrupt_at(tmp_path / "train", 2)
+    assert trained_steps(tmp_path / "train") == 2
+    at_two = _weights(tmp_path / "train" / "checkpoints" / "last" / "pretrained_model")
+    resumed, trained = train(config, tmp_path, dataset_root)
+    assert trained and trained_steps(tmp_path / "train") == 4
+    log = (tmp_path / "train.resumed.2.log").read_text()
+    assert "step:4 " in log and "step:2 " not in log  # steps 3 and 4 only: resumed, not started again
+    weights = _weights(resumed)
+    assert _max_difference(weights, at_two) > 0  # it trained on from step 2
+    assert _max_difference(weights, uninterrupted) < 1e-3
+    # A finished training is reused, not resumed.
+    assert train(config, tmp_path, dataset_root) == (resumed, False)
+
+
+def test_an_interrupted_diffusion_policy_training_resumes_and_gets_its_guided_checkpoint(smoke, tmp_path):
+    config, out, dataset_root = smoke
+    _, trained = train_dp(config, out, dataset_root)
+    assert trained and trained_steps(out / "train_dp") == 4
+    last = Path("checkpoints") / "last" / "pretrained_model"
+    uninterrupted = _weights(out / "train_dp" / last)
+
+    shutil.copytree(out / "train_dp", tmp_path / "train_dp", symlinks=True)
+    shutil.copytree(out / "dataset_dp", tmp_path / "dataset_dp")
+    _interrupt_at(tmp_path / "train_dp", 2)
+    at_two = _weights(tmp_path / "train_dp" / last)
+    resumed, trained = train_dp(config, tmp_path, dataset_root)
+    assert trained and trained_steps(tmp_path / "train_dp") == 4
+    assert json.loads((resumed / "config.json").read_text())["type"] == "cape_dp_guidance"
+    log = (tmp_path / "train_dp.resumed.2.log").read_text()
+    assert "step:4 " in log and "step:2 " not in log
+    weights = _weights(tmp_path / "train_dp" / last)
+    assert _max_difference(weights, at_two) > 0 and _max_difference(weights, uninterrupted) < 1e-3
+
+
+def test_a_checkpoint_beyond_the_configs_steps_is_refused(smoke, tmp_path):
+    config, out, dataset_root = smoke
+    if trained_steps(out / "train") is None:
+        train(config, out, dataset_root)
+    shutil.copytree(out / "train", tmp_path / "train", symlinks=True)
+    shorter = {**config, "train": {**config["train"], "steps": 2}}
+    with pytest.raises(SystemExit, match=r"expected a training of at most 2 steps to resume, got a checkpoint at "
+                                         r"step 4"):
+        train(shorter, tmp_path, dataset_root)
