@@ -224,6 +224,33 @@ def _sweep_jobs(config: dict) -> list[Job]:
 
 
 REALTIME_KEYS = ("tasks", "methods", "episodes", "latency", "videos", "latency_sweep", "calibration")
+_REALTIME_PARTS = {"videos": ("task",), "calibration": ("task", "episodes"),
+                   "latency_sweep": ("tasks", "methods", "periods", "episodes")}
+
+
+def _realtime_episodes(where: str, count) -> tuple[int, ...]:
+    if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= 100:
+        raise ValueError(f"{where}: expected 1..100 episodes per cell, got {count!r}")
+    return spread_episodes(count)
+
+
+def _check_realtime_parts(realtime: dict) -> None:
+    """Refuses an unknown key, a calibration of no real episodes or a negative forced latency, by name."""
+    for part, keys in _REALTIME_PARTS.items():
+        value = realtime.get(part)
+        if value is None:
+            continue
+        if not isinstance(value, dict) or set(value) - set(keys):
+            got = sorted(set(value) - set(keys)) if isinstance(value, dict) else value
+            raise ValueError(f"realtime.{part}: expected an object with keys among {list(keys)}, got {got!r}")
+    calibration = realtime.get("calibration") or {}
+    if "episodes" in calibration:
+        _realtime_episodes("realtime.calibration.episodes", calibration["episodes"])
+    periods = (realtime.get("latency_sweep") or {}).get("periods", [0])
+    if not isinstance(periods, list) or not periods or any(
+            isinstance(p, bool) or not isinstance(p, int | float) or not 0 <= p < float("inf") for p in periods):
+        raise ValueError(f"realtime.latency_sweep.periods: expected a non-empty list of latencies >= 0 (control "
+                         f"periods), got {periods!r}")
 
 
 def _realtime_jobs(config: dict, out: Path | None) -> list[Job]:
@@ -238,6 +265,7 @@ def _realtime_jobs(config: dict, out: Path | None) -> list[Job]:
     unknown = sorted(set(realtime) - set(REALTIME_KEYS))
     if unknown:
         raise ValueError(f"realtime: expected keys among {list(REALTIME_KEYS)}, got {unknown}")
+    _check_realtime_parts(realtime)
     cells = [c.task for c in REALTIME_CELLS]
     tasks = realtime.get("tasks", cells)
     methods = realtime.get("methods", list(ROWS))
@@ -253,7 +281,7 @@ def _realtime_jobs(config: dict, out: Path | None) -> list[Job]:
         raise ValueError(f"realtime.videos.task: expected one of realtime.tasks {tasks}, got {video_task!r}")
     table = config.get("table") or {}
     table_episodes = spread_episodes(table["episodes"]) if table else None
-    episodes = spread_episodes(realtime.get("episodes", 100))
+    episodes = _realtime_episodes("realtime.episodes", realtime.get("episodes", 100))
     jobs = []
     for task in tasks:
         for method in methods:
@@ -278,10 +306,11 @@ def _realtime_jobs(config: dict, out: Path | None) -> list[Job]:
         if ORACLE in sweep_methods or any(m not in ROWS for m in sweep_methods):
             raise ValueError(f"realtime.latency_sweep.methods: expected rows among {list(METHODS)} (the oracle "
                              f"runs without latency), got {sweep_methods!r}")
+        sweep_episodes = _realtime_episodes("realtime.latency_sweep.episodes", sweep.get("episodes", 20))
         for task in sweep_tasks:
             for method in sweep_methods:
                 for p in periods:
-                    jobs.append(Job(method, task, spread_episodes(sweep.get("episodes", 20)),
+                    jobs.append(Job(method, task, sweep_episodes,
                                     method_settings(method, task), "latency_sweep",
                                     latency={"mode": "fixed", "periods": p}))
     return jobs

@@ -86,6 +86,15 @@ def test_a_top_level_latency_leaves_the_real_time_jobs_their_own(tmp_path):
     ({"latency_sweep": {"methods": [ORACLE]}}, r"realtime.latency_sweep.methods: expected rows among"),
     ({"latency": {"mode": "later"}}, r"latency.mode: expected one of .* got 'later'"),
     ({"latency": {"mode": "fixed", "periods": -1}}, r"latency.periods"),
+    ({"episodes": 0}, r"realtime.episodes: expected 1..100 episodes per cell, got 0"),
+    ({"latency_sweep": {"periods": [0, -2]}},
+     r"realtime.latency_sweep.periods: expected a non-empty list of latencies >= 0 \(control periods\), got \[0, -2\]"),
+    ({"latency_sweep": {"period": [1]}},
+     r"realtime.latency_sweep: expected an object with keys among \['tasks', 'methods', 'periods', 'episodes'\], "
+     r"got \['period'\]"),
+    ({"latency_sweep": {"episodes": 500}}, r"realtime.latency_sweep.episodes: expected 1..100 episodes per cell"),
+    ({"calibration": {"episodes": 0}}, r"realtime.calibration.episodes: expected 1..100 episodes per cell, got 0"),
+    ({"videos": "crossing_full"}, r"realtime.videos: expected an object with keys among \['task'\], got 'crossing_full'"),
 ])
 def test_bad_real_time_settings_are_refused_before_anything_runs(tmp_path, realtime, match):
     with pytest.raises(ValueError, match=match):
