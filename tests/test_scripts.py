@@ -64,7 +64,7 @@ def venv_version(checkout: Path) -> str:
     ).stdout.strip()
 
 
-@pytest.mark.parametrize("script", ["test.sh", "reproduce.sh"])
+@pytest.mark.parametrize("script", ["test.sh", "reproduce.sh", "full_run.sh"])
 def test_only_python_310_stops_with_one_line_before_creating_anything(checkout, script):
     bin_dir = checkout.parent / "bin"
     write_stub(bin_dir / "python3", "3.10.12")
