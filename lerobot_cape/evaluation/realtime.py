@@ -222,13 +222,8 @@ class LatencySettings:
         planners (`planner` settings; what `planner_kind` finds on their loaded policies)."""
         if self.model is None:
             return
-        from lerobot_cape.evaluation.classical import CLASSICAL_PLANNERS
-        from lerobot_cape.evaluation.methods import DIFFUSION_POLICY_PLANNERS
-
         for planner in dict.fromkeys(planners):
-            kind = (WAYPOINT if planner in CLASSICAL_PLANNERS else CHUNKED if planner in DIFFUSION_POLICY_PLANNERS
-                    else RTC)
-            self.model.require(kind, f"planner {planner!r}")
+            self.model.require(planner_kind_of(planner), f"planner {planner!r}")
 
     def describe(self) -> dict:
         """What ran, for results: the settings and, when modelled, the calibration used."""
@@ -293,6 +288,14 @@ class RealTimeEpisode:
         """The latency fields of an episode record (`runner.EpisodeRecord`)."""
         return {"latency_mode": settings.mode, "latency_s": [c.latency_s for c in self.calls],
                 "mean_latency_s": self.mean_latency_s, "held_s": self.held_s, "latency_periods": settings.periods}
+
+
+def planner_kind_of(planner: str) -> str:
+    """The kind of planner (whose unit costs it is charged) of a row's `planner` setting."""
+    from lerobot_cape.evaluation.classical import CLASSICAL_PLANNERS
+    from lerobot_cape.evaluation.methods import DIFFUSION_POLICY_PLANNERS
+
+    return WAYPOINT if planner in CLASSICAL_PLANNERS else CHUNKED if planner in DIFFUSION_POLICY_PLANNERS else RTC
 
 
 def replan_interval(policy) -> int | None:

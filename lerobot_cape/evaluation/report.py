@@ -221,13 +221,32 @@ def _plan_times(records: list[dict]) -> list[float]:
     return [t for r in records for t in (*r["first_plan_s"], *r["refinement_s"])]
 
 
-def sweep_summary(records: list[dict], grid: dict | None = None) -> dict:
+def modelled_ms_per_call(records: list[dict], model) -> float | None:
+    """The planning call of these episodes priced at a latency calibration (`realtime.LatencyModel`): the mean
+    call's counted work at its unit costs, as the real-time executor would charge it; None without the counts."""
+    from lerobot_cape.evaluation.realtime import planner_kind_of
+
+    calls = sum(len(r["first_plan_s"]) + len(r["refinement_s"]) for r in records)
+    if not calls or any(r.get("work") is None for r in records):
+        return None
+    total: dict[str, int] = defaultdict(int)
+    for r in records:
+        for item, n in r["work"].items():
+            total[item] += n
+    kinds = {planner_kind_of(r["overrides"]["planner"]) for r in records}
+    if len(kinds) != 1:
+        raise ValueError(f"records: expected one kind of planner to price, got {sorted(kinds)}")
+    return 1000.0 * model.seconds({item: n / calls for item, n in total.items()}, kinds.pop())
+
+
+def sweep_summary(records: list[dict], grid: dict | None = None, model=None) -> dict:
     """One sweep's points and each method's best: {"settings": swept names, "tasks", "points": [...], "best"}.
 
     A point is a method at one value of the swept settings, on every task of the sweep: SR/CR/NCR per task,
     the mean SR over its tasks (each task counts once), and the wall time of a planning call (mean over every
-    call of its episodes) and per episode. The best point of a method has the highest mean SR; a tie goes to
-    the faster call, then to the fewer planning seconds per episode.
+    call of its episodes) and per episode; with `model` (a latency calibration), also the mean call priced at it
+    (`modelled_ms_per_call`: what the real-time table charges). The best point of a method has the highest mean
+    SR; a tie goes to the faster call, then to the fewer planning seconds per episode.
     """
     keys = swept_settings(records, grid)
     tasks = list(dict.fromkeys(r["task"] for r in records))
@@ -249,6 +268,7 @@ def sweep_summary(records: list[dict], grid: dict | None = None) -> dict:
             "plan_ms_per_call": 1000.0 * float(np.mean(times)) if times else None,
             "plan_s_per_episode": sum(times) / len(rs),
             "latency_ms_per_call": 1000.0 * float(np.mean(latencies)) if latencies else None,
+            "modelled_ms_per_call": None if model is None else modelled_ms_per_call(rs, model),
         })
     best = {}
     for method in dict.fromkeys(p["method"] for p in points):
@@ -267,9 +287,9 @@ def sweep_summary(records: list[dict], grid: dict | None = None) -> dict:
     return {"settings": keys, "tasks": tasks, "points": points, "best": best}
 
 
-def sweep_summaries(records: list[dict], sweeps: dict | None = None) -> dict:
+def sweep_summaries(records: list[dict], sweeps: dict | None = None, model=None) -> dict:
     """{sweep name: `sweep_summary`} for every sweep with records; `sweeps`: the run's config["sweeps"]
-    (for the grids' setting names)."""
+    (for the grids' setting names); `model`: a latency calibration to price the planning calls at."""
     sweeps = sweeps or {}
     names = list(dict.fromkeys([*sweeps, *(r["study"].removeprefix(SWEEP_PREFIX) for r in records
                                           if r["study"].startswith(SWEEP_PREFIX))]))
@@ -277,7 +297,7 @@ def sweep_summaries(records: list[dict], sweeps: dict | None = None) -> dict:
     for name in names:
         rs = [r for r in records if r["study"] == SWEEP_PREFIX + name]
         if rs:
-            summaries[name] = sweep_summary(rs, sweeps.get(name, {}).get("grid"))
+            summaries[name] = sweep_summary(rs, sweeps.get(name, {}).get("grid"), model)
     return summaries
 
 
@@ -290,8 +310,10 @@ def sweep_table_markdown(name: str, summary: dict) -> str:
     method's best point and why."""
     keys, tasks = summary["settings"], summary["tasks"]
     latency = any(p["latency_ms_per_call"] is not None for p in summary["points"])
+    priced = any(p.get("modelled_ms_per_call") is not None for p in summary["points"])
     header = ["method", *keys, *(f"{t} SR/CR/NCR" for t in tasks), "mean SR", "plan ms per call",
-              "plan s per episode", *(["latency ms per call"] if latency else []), "episodes"]
+              "plan s per episode", *(["latency ms per call"] if latency else []),
+              *(["modelled ms per call"] if priced else []), "episodes"]
     lines = [f"### Sweep `{name}`", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
 
     def ms(value):
@@ -300,7 +322,8 @@ def sweep_table_markdown(name: str, summary: dict) -> str:
     for p in summary["points"]:
         row = [p["method"], *(_value(p["settings"][k]) for k in keys), *(_cell(p["cells"].get(t)) for t in tasks),
                f"{p['mean_SR']:.2f}", ms(p["plan_ms_per_call"]), f"{p['plan_s_per_episode']:.2f}",
-               *([ms(p["latency_ms_per_call"])] if latency else []), str(p["episodes"])]
+               *([ms(p["latency_ms_per_call"])] if latency else []),
+               *([ms(p.get("modelled_ms_per_call"))] if priced else []), str(p["episodes"])]
         lines.append("| " + " | ".join(row) + " |")
     lines.append("")
     for method, best in summary["best"].items():
@@ -781,8 +804,10 @@ def results_document(results: dict, source: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """`cape-report RESULTS_JSON [--out PAGE] [--sweeps]`: a run's tables as Markdown, from its results.json;
-    `--sweeps`: only its validation sweeps' tables, each naming the best setting of every row."""
+    """`cape-report RESULTS_JSON [--out PAGE] [--sweeps [--calibration FILE]]`: a run's tables as Markdown, from
+    its results.json; `--sweeps`: only its validation sweeps' tables, each naming the best setting of every row;
+    `--calibration`: each point's planning call also priced at that latency calibration (from the run folder's
+    episode records, which count each episode's planning work)."""
     import argparse
 
     parser = argparse.ArgumentParser(description=main.__doc__)
@@ -790,7 +815,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, help="write the page here (default: print it)")
     parser.add_argument("--sweeps", action="store_true",
                         help="only the validation sweeps (a cape-reproduce config with 'sweeps', e.g. sweep_dp)")
+    parser.add_argument("--calibration", type=Path,
+                        help="with --sweeps: price each point's planning call at this cape-calibrate-latency file")
     args = parser.parse_args(argv)
+    if args.calibration is not None and not args.sweeps:
+        parser.error("--calibration: expected together with --sweeps, got it alone")
     path = args.results / "results.json" if args.results.is_dir() else args.results
     try:
         results = json.loads(path.read_text())
@@ -803,7 +832,14 @@ def main(argv: list[str] | None = None) -> None:
         if not results.get("sweeps"):
             raise SystemExit(f"results: expected the results of a run with sweeps ('sweeps' with points), got "
                              f"none in {str(path)!r}")
-        page = sweeps_markdown(results["sweeps"]) + "\n"
+        sweeps = results["sweeps"]
+        if args.calibration is not None:
+            from lerobot_cape.evaluation.realtime import LatencyModel
+
+            model = LatencyModel.load(args.calibration)
+            records = [r for r in load_records(path.parent) if r["study"].startswith(SWEEP_PREFIX)]
+            sweeps = sweep_summaries(records, results["run"].get("settings", {}).get("sweeps"), model)
+        page = sweeps_markdown(sweeps) + "\n"
     else:
         page = results_document(results, " ".join(argv if argv is not None else sys.argv[1:]))
     if args.out:

@@ -44,6 +44,7 @@ from lerobot_cape.evaluation.methods import (
     inference_defaults,
 )
 from lerobot_cape.evaluation.realtime import LatencySettings, RealTimeExecutor
+from lerobot_cape.policy import work
 from lerobot_cape.policy.configuration_cape import CapeConfig
 
 ENV_TYPE = "panda_clutter"
@@ -75,6 +76,9 @@ class EpisodeRecord(EpisodeMetrics):
     held_s: float | None = None  # simulated seconds without a new target (before the first plan, past a plan's end)
     latency_periods: float | None = None  # the forced latency in control periods (mode "fixed")
     obstacle_speeds: list[float] | None = None  # m/s of each moving obstacle (None on a static scene)
+    # The planning work of the whole episode (`policy.work` counts, summed over its calls), so that a synchronous
+    # run's planning can be priced at a latency calibration afterwards (`cape-report --sweeps --calibration`).
+    work: dict[str, int] | None = None
 
 
 def load_policy(policy_path: str | Path, env_cfg, overrides: dict):
@@ -239,6 +243,7 @@ def _run_episode(env, policy, preprocessor, postprocessor, env_preprocessor, env
     # The policy's timing lists span its lifetime; this episode's entries are the ones added below.
     first_plans_before, refinements_before = len(policy.first_plan_wall_times), len(policy.refinement_wall_times)
     latency = {}
+    work_before = work.snapshot()
     if executor is None:
         # rollout draws a per-step bar that only SLURM turns off; ours counts episodes, so its bar goes.
         with mock.patch.object(lerobot_eval, "inside_slurm", return_value=True):
@@ -273,6 +278,7 @@ def _run_episode(env, policy, preprocessor, postprocessor, env_preprocessor, env
         obstacles=observer.obstacles,
         time_to_goal_s=metrics.steps * CONTROL_PERIOD if metrics.outcome == "success" else None,
         obstacle_speeds=observer.obstacle_speeds,
+        work={item: n for item, n in work.since(work_before).items() if n},
         **latency,
     )
     return record, observer.frames

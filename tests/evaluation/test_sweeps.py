@@ -97,6 +97,22 @@ def test_the_best_point_has_the_highest_sr_and_a_tie_goes_to_the_faster_call():
     assert sweep_summary(records)["best"]["MPD"]["settings"] == {"plan_candidates": 4}
 
 
+def test_a_points_planning_call_is_priced_at_a_latency_calibration_from_its_counted_work():
+    from lerobot_cape.evaluation.realtime import LatencyModel
+
+    records = [_record(16, "success", 0.5), _record(16, "collision", 0.7)]
+    records[0]["work"] = {"network_calls": 25, "network_rows": 100}
+    records[1]["work"] = {"network_calls": 25, "network_rows": 100, "cost_gradients": 10}
+    records[1]["refinement_s"] = [0.1]  # a second call: three in all
+    model = LatencyModel({"call": 0.002, "network_calls": 0.001, "network_rows": 0.0005, "cost_gradients": 0.003})
+    point = sweep_summary(records, {"plan_candidates": [16]}, model)["points"][0]
+    # per call: 0.002 + (50 * 0.001 + 200 * 0.0005 + 10 * 0.003) / 3 s
+    assert point["modelled_ms_per_call"] == pytest.approx(1000 * (0.002 + (0.05 + 0.1 + 0.03) / 3))
+    assert sweep_summary(records, {"plan_candidates": [16]})["points"][0]["modelled_ms_per_call"] is None
+    del records[0]["work"]  # a record from before the counts were kept: not priced
+    assert sweep_summary(records, {"plan_candidates": [16]}, model)["points"][0]["modelled_ms_per_call"] is None
+
+
 # --- one tiny run of the bundled sweeps -------------------------------------------------------------------
 
 def _tiny(tmp: Path) -> Path:
@@ -180,6 +196,24 @@ def test_the_report_names_each_rows_best_point_from_the_results(tiny_sweeps, cap
     assert f"Best DP: horizon={best['horizon']}, n_action_steps={best['n_action_steps']} (" in page
     assert "Best OMPL (observed cloud): plan_time_limit_s=" in page and "## Validation sweeps" in (
         out / "results.md").read_text()
+
+
+@pytest.mark.slow
+def test_the_report_prices_each_points_planning_at_a_calibration(tiny_sweeps, capsys, tmp_path):
+    from lerobot_cape.evaluation.realtime import ALL_UNIT_COSTS, CALIBRATION_VERSION
+
+    out, _ = tiny_sweeps
+    records = [json.loads(line) for path in (out / "episodes").glob("sweep_*.jsonl")
+               for line in path.read_text().splitlines()]
+    assert all(r["work"] for r in records)  # every row counted its planning work
+    calibration = tmp_path / "calibration.json"
+    calibration.write_text(json.dumps({"version": CALIBRATION_VERSION, "unit_costs": dict.fromkeys(ALL_UNIT_COSTS, 1e-4)}))
+    capsys.readouterr()
+    report_main([str(out), "--sweeps", "--calibration", str(calibration)])
+    page = capsys.readouterr().out
+    assert page.count("### Sweep `") == 5 and page.count("modelled ms per call") == 5
+    with pytest.raises(SystemExit):
+        report_main([str(out), "--calibration", str(calibration)])  # only with --sweeps
 
 
 @pytest.mark.slow
