@@ -95,3 +95,18 @@ def test_a_checkpoint_beyond_the_configs_steps_is_refused(smoke, tmp_path):
     with pytest.raises(SystemExit, match=r"expected a training of at most 2 steps to resume, got a checkpoint at "
                                          r"step 4"):
         train(shorter, tmp_path, dataset_root)
+
+
+def test_train_only_makes_the_checkpoints_and_runs_no_episode(smoke, tmp_path, capsys):
+    from lerobot_cape.evaluation import reproduce
+
+    config, out, dataset_root = smoke
+    train(config, out, dataset_root)
+    train_dp(config, out, dataset_root)
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(config))
+    capsys.readouterr()
+    reproduce.main(["--config", str(path), "--out", str(out), "--train-only"])
+    printed = capsys.readouterr().out
+    assert "[train] reusing" in printed and "[train_dp] reusing" in printed and "--train-only" in printed
+    assert not (out / "episodes").exists() and not (out / "results.json").exists()
