@@ -52,7 +52,8 @@ the episode's earlier calls: the slowest re-plan so far, else the first plan. Ea
 own unit costs (`ROW_UNIT_COSTS`): CAPE's network passes and cost evaluations, Diffusion Policy's network
 passes (a different U-Net) and cost evaluations, OMPL's validity checks, point distances and IK solves.
 OMPL's wall-clock budget per plan (`plan_time_limit_s`) is counted on the modelled clock in "modelled"
-mode, so that its plans, too, are the same on every rerun.
+mode and not at all in "fixed" mode (its validity-check budget alone bounds the search), so that its plans,
+too, are the same on every rerun in both.
 """
 
 from __future__ import annotations
@@ -480,7 +481,11 @@ class RealTimeExecutor:
         return takeover, chunk
 
     def _planning_clock(self, counted: dict[str, int], kind: str) -> Callable[[], float]:
-        """What a waypoint planner's time budget counts on: the modelled seconds of the call so far, or the wall."""
+        """What a waypoint planner's time budget counts on: the modelled seconds of the call so far ("modelled"),
+        a clock that stands still ("fixed": the call takes the given latency whatever it does, so its search is
+        bounded by its count budget alone, not by the machine), or the wall ("measured")."""
+        if self.settings.mode == "fixed":
+            return lambda: 0.0
         if self.settings.mode != "modelled":
             return time.perf_counter
         model = self.settings.model
