@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The full comparison in dependency order, each step resuming where an interrupted run stopped
 # (docs/sweeps.md, "In order, with the full run"): the full run's trainings, then the baseline rows'
-# validation sweeps on those networks, then their tables. Choosing each row's best point in
-# evaluation/methods.py and the one full run come after, by hand (the choice is reviewed, not automatic).
+# validation sweeps on those networks (DP's last: it trains two more networks, hours here), then their tables.
+# Choosing each row's best point in evaluation/methods.py and the one full run come after, by hand (the choice
+# is reviewed, not automatic).
 # Usage: bash scripts/full_run.sh [RUNS_DIR]   (default: runs/)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,8 +18,8 @@ cape=.venv/bin/cape-reproduce
 $cape --full --out "$runs/results_full" --train-only
 checkpoint="$runs/results_full/train/checkpoints/last/pretrained_model"
 $cape --config sweep_mpd --out "$runs/results_sweep_mpd" --policy-path "$checkpoint"
-$cape --config sweep_dp --out "$runs/results_sweep_dp" --dp-policy-path "$runs/results_full/dp_guidance"
 $cape --config sweep_ompl --out "$runs/results_sweep_ompl"
+$cape --config sweep_dp --out "$runs/results_sweep_dp" --dp-policy-path "$runs/results_full/dp_guidance"
 for sweep in mpd dp ompl; do
   .venv/bin/cape-report "$runs/results_sweep_$sweep" --sweeps
 done

@@ -12,6 +12,7 @@ from lerobot.utils.constants import OBS_ENV_STATE
 
 from lerobot_cape.constants import OBS_GOAL
 from lerobot_cape.policy.configuration_cape import GUIDANCE_SPACES
+from lerobot_cape.policy.motion import validate_motion_settings
 
 # Diffusion Policy takes no goal input of its own; a state-only policy must have an environment state
 # (`DiffusionConfig.validate_features`), so the 9-D goal pose travels as that.
@@ -41,6 +42,8 @@ class CapeDPGuidanceConfig(DiffusionConfig):
         chi_reference_steps: T of the CAPE schedule that `chi` counts on (`CapeConfig.num_diffusion_steps`).
         sphere_radius: r_eef, radius (m) of the sphere approximating the end-effector in the cost.
         safety_margin: epsilon, safety distance (m) added to the radius in the cost.
+        obstacle_motion, motion_horizon_s, control_period_s: time-indexed guidance, as `CapeConfig`'s
+            (action j of a chunk is j - (n_obs_steps - 1) control periods after the observation).
     """
 
     guidance_scale: float = 0.2
@@ -49,9 +52,13 @@ class CapeDPGuidanceConfig(DiffusionConfig):
     chi_reference_steps: int = 25
     sphere_radius: float = 0.08
     safety_margin: float = 0.06
+    obstacle_motion: str = "none"
+    motion_horizon_s: float = 1.0
+    control_period_s: float = 0.1
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        validate_motion_settings(self.obstacle_motion, self.motion_horizon_s, self.control_period_s)
         if self.guidance_space not in GUIDANCE_SPACES:
             raise ValueError(
                 f"guidance_space: expected one of {GUIDANCE_SPACES}, got {self.guidance_space!r}"

@@ -26,6 +26,7 @@ from lerobot_cape.dp_guidance.configuration_cape_dp_guidance import CapeDPGuidan
 from lerobot_cape.policy import work
 from lerobot_cape.policy.collision_cost import SphereCollisionCost
 from lerobot_cape.policy.diffusion import PointCloud, guidance_gradient
+from lerobot_cape.policy.motion import ObstacleMotion, PointIdentityMotion, moving_points
 
 # LeRobot's min-max normaliser replaces a zero range by this epsilon; the inverse here must match it.
 _MIN_MAX_EPS = 1e-8
@@ -81,11 +82,31 @@ class CapeDPGuidancePolicy(DiffusionPolicy):
     def reset(self) -> None:
         super().reset()
         self._chunks_since_reset = 0
+        self._motion = PointIdentityMotion() if self.config.obstacle_motion != "none" else None
+        self._obstacle_motion: ObstacleMotion | None = None
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """LeRobot's `select_action`, the batch's cloud first read for its moving points (`obstacle_motion`)."""
+        self.observe_obstacles(batch)
+        return super().select_action(batch, noise=noise)
+
+    def observe_obstacles(self, batch: dict[str, Tensor]) -> None:
+        """One control period's cloud, for the velocities of its points (with `obstacle_motion`; the real-time
+        executor calls it every period, as `select_action` does)."""
+        cloud = _point_cloud(batch) if self._motion is not None else None
+        if cloud is None:
+            return
+        elapsed = torch.full((len(cloud.points),), self.config.control_period_s)
+        self._obstacle_motion = moving_points(self.config, cloud.mask,
+                                              self._motion.update(cloud.points, cloud.mask, elapsed))
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """LeRobot's chunk, sampled with guidance against the batch's point cloud; timed."""
         self.diffusion.point_cloud = _point_cloud(batch)
+        if self.diffusion.point_cloud is not None and self._motion is not None:
+            self.diffusion.point_cloud.motion = self._obstacle_motion
         started = time.perf_counter()
         actions = super().predict_action_chunk(batch, noise=noise)
         times = self.first_plan_wall_times if self._chunks_since_reset == 0 else self.refinement_wall_times
@@ -116,6 +137,7 @@ class GuidedDiffusionModel(DiffusionModel):
             config.sphere_radius,
             config.safety_margin,
             positions_in_metres=lambda tau: self.unnormalize(tau)[..., :3],
+            first_step=1 - config.n_obs_steps,
         )
         self.point_cloud: PointCloud | None = None
         self.last_sample: Tensor | None = None

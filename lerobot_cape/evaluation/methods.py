@@ -8,6 +8,7 @@ OMPL rows are classical anchors beside them (`classical.py`), run through the sa
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import re
 from dataclasses import dataclass, field
 
@@ -53,9 +54,20 @@ EXTENDED_INFERENCE: dict = {"collision_geometry": "hand_wrist", "safety_margin":
 # low over obstacles seen late: the paper's sphere at the TCP with its margin joins them there. In the full
 # regime it would close Env1's hand-sized gaps, so it applies to the limited regime only.
 LIMITED_REGIME_INFERENCE: dict = {"collision_geometry": "hand_wrist_sphere", "safety_margin": 0.06}
+# Beyond the paper, for every guided row (not CAPE (paper)): time-indexed guidance on moving obstacles
+# (`policy.motion`), each cloud row's velocity read from the previous cloud's same row, each waypoint checked
+# against where the points will be then. A no-op where nothing moves (Env1-4 plan exactly as without it).
+# Chosen on validation layouts: docs/beyond_the_paper.md, "Moving obstacles".
+MOVING_OBSTACLE_INFERENCE: dict = {"obstacle_motion": "point_identity", "motion_horizon_s": 1.0}
 # The links stay out of the limited regime's cost: the wrist camera rarely sees where they pass, and on
-# validation they changed no outcome there, at a cost in time.
-FULL_REGIME_ONLY: tuple[str, ...] = ("arm_links", "arm_margin")
+# validation they changed no outcome there, at a cost in time. So does the obstacles' motion: a camera's
+# cloud has no rows that stay the same point (the voxel window's), so point identity would read noise.
+FULL_REGIME_ONLY: tuple[str, ...] = ("arm_links", "arm_margin", *MOVING_OBSTACLE_INFERENCE)
+# CAPE's own schedule: a refinement every waypoint (m 1) with four denoising steps (delta 4) instead of the
+# paper's m 2, delta 2. Each refinement moves the plan further and one period sooner, which moving obstacles
+# need (validation: crossing and late 0.81 -> 0.94 mean SR with time-indexed guidance), and Env1 / Env3 wrist /
+# Env4 did not notice beyond chance (docs/beyond_the_paper.md, "Moving obstacles").
+CAPE_SCHEDULE: dict = {"m": 1, "delta": 4}
 
 # LeRobot's own Diffusion Policy (`lerobot-train --policy.type=diffusion`, its own checkpoint), run as policy
 # type `cape_dp_guidance`: with the collision guidance (the paper's DP+Guidance) and without it (plain DP).
@@ -66,11 +78,11 @@ DIFFUSION_POLICY_PLANNERS: dict[str, bool] = {"lerobot_dp_guidance": True, "lero
 # MPD+Refine in every column (docs/beyond_the_paper.md).
 METHODS: dict[str, dict] = {
     "DP": {"planner": "lerobot_dp"},
-    "DP+Guidance": {"planner": "lerobot_dp_guidance"},
-    "MPD": {"planner": "mpd", **EXTENDED_INFERENCE},
-    "MPD+Refine": {"planner": "mpd_refine", **EXTENDED_INFERENCE},
+    "DP+Guidance": {"planner": "lerobot_dp_guidance", **MOVING_OBSTACLE_INFERENCE},
+    "MPD": {"planner": "mpd", **EXTENDED_INFERENCE, **MOVING_OBSTACLE_INFERENCE},
+    "MPD+Refine": {"planner": "mpd_refine", **EXTENDED_INFERENCE, **MOVING_OBSTACLE_INFERENCE},
     "CAPE (paper)": {"planner": "cape", **PAPER_INFERENCE},
-    "CAPE": {"planner": "cape", **EXTENDED_INFERENCE},
+    "CAPE": {"planner": "cape", **EXTENDED_INFERENCE, **MOVING_OBSTACLE_INFERENCE, **CAPE_SCHEDULE},
     # Classical anchors (evaluation/classical.py): OMPL RRTConnect, no checkpoint; the first sees the
     # layout's true obstacles (an upper bound), the second only the point cloud the policies receive.
     "OMPL (true geometry)": {"planner": "ompl_true_geometry"},
@@ -112,13 +124,14 @@ def effective_settings(config: PreTrainedConfig) -> dict:
 
 def method_settings(method: str, task: str) -> dict:
     """A row's settings on one env task (every inference field it leaves out runs at the paper's default):
-    the extended rows use the limited regime's geometry and no arm links on wrist tasks."""
+    the extended rows use the limited regime's geometry on wrist tasks, and no row the arm links or the
+    obstacles' motion there."""
     settings = dict(ROWS[method])
-    extended = all(settings.get(k) == v for k, v in EXTENDED_INFERENCE.items())
-    if extended and task.endswith("_wrist"):
-        settings.update(LIMITED_REGIME_INFERENCE)
+    if task.endswith("_wrist"):
+        if all(settings.get(k) == v for k, v in EXTENDED_INFERENCE.items()):
+            settings.update(LIMITED_REGIME_INFERENCE)
         for key in FULL_REGIME_ONLY:
-            del settings[key]
+            settings.pop(key, None)
     return settings
 
 
@@ -161,6 +174,9 @@ PAPER_TABLE: dict[str, dict] = {
 }
 
 
+MAX_JOB_NAME = 200  # characters of a job's name, its episodes' file name
+
+
 @dataclass(frozen=True)
 class Job:
     """A batch of benchmark episodes of one method (with overrides) on one cell."""
@@ -187,4 +203,9 @@ class Job:
         method = re.sub(r"[^A-Za-z0-9]+", "_", self.method).strip("_")  # a file name: "OMPL (true geometry)"
         periods = self.latency.get("periods")
         latency = f"latency_{self.latency['mode']}{'' if periods is None else periods}" if self.latency else ""
-        return "-".join(p for p in (self.study, method, self.task, settings, self.tag, latency) if p)
+        name = "-".join(p for p in (self.study, method, self.task, settings, self.tag, latency) if p)
+        if len(name) <= MAX_JOB_NAME:
+            return name
+        # Too long for a file name (255 bytes, with ".jsonl" or a video's "-seed..-collision.mp4" added): the
+        # readable start and a digest of the whole; every setting is in the records anyway.
+        return f"{name[: MAX_JOB_NAME - 13]}-{hashlib.sha1(name.encode()).hexdigest()[:12]}"

@@ -537,6 +537,8 @@ def _observe(policy, kind: str, batch: dict, index: int | None) -> None:
         return
     # As DiffusionPolicy.select_action fills its observation queues (its chunk is sampled from them).
     batch = {key: value for key, value in batch.items() if key != ACTION}
+    if hasattr(policy, "observe_obstacles"):  # DP+Guidance reads each period's cloud for moving points
+        policy.observe_obstacles(batch)
     if policy.config.image_features:
         batch[OBS_IMAGES] = torch.stack([batch[key] for key in policy.config.image_features], dim=-4)
     policy._queues = populate_queues(policy._queues, batch)

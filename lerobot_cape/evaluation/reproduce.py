@@ -42,6 +42,7 @@ from lerobot_cape.evaluation.classical import CLASSICAL_PLANNERS
 from lerobot_cape.evaluation.methods import (
     DIFFUSION_POLICY_PLANNERS,
     METHODS,
+    MOVING_OBSTACLE_INFERENCE,
     MOVING_TASKS,
     ORACLE,
     REALTIME_CELLS,
@@ -161,7 +162,7 @@ def _study_jobs(config: dict, out: Path | None = None) -> list[Job]:
     return jobs
 
 
-SWEEP_KEYS = ("methods", "tasks", "episodes", "grid", "description")
+SWEEP_KEYS = ("methods", "tasks", "episodes", "grid", "description", "without")
 SWEEP_PREFIX = "sweep_"  # a sweep's jobs have study "sweep_<name>"
 DP_CHUNK = ("horizon", "n_action_steps")  # set together: each pair is a Diffusion Policy training of its own
 
@@ -212,14 +213,18 @@ def _sweep_jobs(config: dict) -> list[Job]:
         if not sweep.get("tasks"):
             raise ValueError(f"sweeps.{name}.tasks: expected a non-empty list of env tasks, got {sweep.get('tasks')!r}")
         episodes = spread_episodes(sweep["episodes"])
+        # Row settings the sweep runs without (at the paper's default): a sweep made before a row gained them.
+        without = sweep.get("without") or []
+        if not isinstance(without, list) or not all(isinstance(k, str) for k in without):
+            raise ValueError(f"sweeps.{name}.without: expected a list of setting names, got {without!r}")
         for task in sweep["tasks"]:
             for method in methods:
                 for point in sweep_points(name, sweep.get("grid")):
                     if any(k in point for k in DP_CHUNK) and METHODS[method]["planner"] not in DIFFUSION_POLICY_PLANNERS:
                         raise ValueError(f"sweeps.{name}.grid: horizon and n_action_steps are Diffusion Policy's "
                                          f"trainings, got them for {method!r}")
-                    jobs.append(Job(method, task, episodes, {**method_settings(method, task), **point},
-                                    SWEEP_PREFIX + name))
+                    row = {k: v for k, v in method_settings(method, task).items() if k not in without}
+                    jobs.append(Job(method, task, episodes, {**row, **point}, SWEEP_PREFIX + name))
     return jobs
 
 
@@ -435,8 +440,11 @@ def make_data(config: dict, out: Path) -> tuple[Path, bool]:
 def checkpoint_inference(config: dict) -> dict:
     """The inference settings the trained checkpoint carries: the run's shared `inference`, then the CAPE
     row's, so that a user who loads it elsewhere plans as the table's CAPE does. The rows themselves do not
-    read them (`runner.load_policy` starts every row from the paper's defaults)."""
-    return {**config.get("inference", {}), **METHODS["CAPE"]}
+    read them (`runner.load_policy` starts every row from the paper's defaults). Not the obstacles' motion:
+    whether a cloud's rows stay the same points is a property of the user's pipeline, so a checkpoint loads
+    with the paper's static cost until its user says so."""
+    row = {k: v for k, v in METHODS["CAPE"].items() if k not in MOVING_OBSTACLE_INFERENCE}
+    return {**config.get("inference", {}), **row}
 
 
 def trained_steps(train_dir: Path) -> int | None:

@@ -70,8 +70,13 @@ def sphere_centres(poses: Tensor, offsets: Tensor) -> Tensor:
 _BOUND_SLACK = 1e-6  # m, far above float32 rounding of distances under a metre (~1e-7 m)
 
 
-def nearest_obstacle_distance(centres: Tensor, point_cloud: PointCloud, within: float | None = None) -> Tensor:
+def nearest_obstacle_distance(centres: Tensor, point_cloud: PointCloud, within: float | None = None,
+                              steps: Tensor | None = None) -> Tensor:
     """(B, M, 3) points -> (B, M) distance to the nearest real cloud point (inf for an empty cloud).
+
+    With `steps` (M,) (control periods after the observation at which the arm is at each point) and a cloud
+    with moving points (`PointCloud.motion`), each point meets the moving points where they will be then,
+    rounded to a whole period (`motion.ObstacleMotion.seconds`): time-indexed guidance.
 
     With `within` (m), distances beyond `within` may come back as inf: what a cost max(0, r - d) with
     r <= within needs, found faster (the nearest-point search stops there). The search bound has a
@@ -82,6 +87,8 @@ def nearest_obstacle_distance(centres: Tensor, point_cloud: PointCloud, within: 
     nearest point is found without autograd and the distance to it recomputed with autograd: the same
     gradient as differentiating the min over all P distances, at a fraction of the cost.
     """
+    if steps is not None and point_cloud.motion is not None and point_cloud.points.shape[1] > 0:
+        return _time_indexed_distance(centres, point_cloud, within, steps)
     if point_cloud.points.shape[1] == 0:
         # Kept attached to `centres` so that a cost built on it still has a (zero) gradient.
         return centres[..., 0] * 0.0 + torch.inf
@@ -92,13 +99,38 @@ def nearest_obstacle_distance(centres: Tensor, point_cloud: PointCloud, within: 
         bound = None if within is None else within + _BOUND_SLACK
         nearest_index = point_cloud.nearest_index().query(centres, bound).to(points.device)
     beyond = nearest_index < 0
-    nearest_point = points.gather(1, nearest_index.clamp(min=0).unsqueeze(-1).expand(-1, -1, 3))
-    nearest = torch.where(beyond, torch.inf, torch.linalg.vector_norm(centres - nearest_point, dim=-1))
+    nearest_point = points.gather(1, nearest_index.clamp(min=0).unsqueeze(-1).expand(-1, -1, points.shape[-1]))
+    # The spatial distance (a space-time query's time coordinates are equal, so its first three are the gap).
+    gap = (centres - nearest_point)[..., :3]
+    nearest = torch.where(beyond, torch.inf, torch.linalg.vector_norm(gap, dim=-1))
     if point_cloud.has_real_points_in_every_row():
         return nearest
     # A point with no real point in the cloud (all masked) is infinitely far: no cost.
     empty = ~point_cloud.mask.any(dim=1, keepdim=True)
     return torch.where(empty, torch.inf, nearest)
+
+
+def _time_indexed_distance(centres: Tensor, point_cloud: PointCloud, within: float | None, steps: Tensor) -> Tensor:
+    """`nearest_obstacle_distance` against the static points and the moving points where they will be.
+
+    The moving points of every whole period ahead are one cloud in space-time (`PointCloud.space_time`: x, y,
+    z and the period's time, scaled so far apart that no search crosses periods), so one search answers
+    every query at its own time; the distance is the spatial one (the time coordinates are equal).
+    """
+    # With `keep_now`, the moving points count where they are now too: a plan may not count on them leaving.
+    static = nearest_obstacle_distance(centres, point_cloud if point_cloud.motion.keep_now
+                                       else point_cloud.static_part(), within)
+    periods = steps.detach().round().clamp(max=point_cloud.motion.periods_ahead()).long()
+    times = point_cloud.space_time_coordinates().to(centres)[periods.to(centres.device)]
+    queries = torch.cat([centres, times.view(1, -1, 1).expand(centres.shape[0], -1, 1)], dim=-1)
+    moving = nearest_obstacle_distance(queries, point_cloud.space_time(), within)
+    return torch.minimum(static, moving)
+
+
+def waypoint_steps(count: int, per_waypoint: int = 1, spheres: int = 1) -> Tensor:
+    """The `steps` of `count` poses sampled `per_waypoint` per segment from waypoint 0, each with `spheres`
+    sphere centres (waypoint j is j control periods after the observation)."""
+    return (torch.arange(count, dtype=torch.float32) / per_waypoint).repeat_interleave(spheres)
 
 
 class _Placed(dict):
@@ -200,6 +232,8 @@ class SphereCollisionCost:
         arm_links: add the arm's links 2-6 (`ArmLinkSpheres`; needs `poses_in_world` and the cloud's
             `arm_joints`).
         arm_margin: epsilon (m) of the link spheres.
+        first_step: control periods from the observation to the trajectory's first pose (Diffusion
+            Policy's chunk starts n_obs_steps - 1 periods before it), for a cloud with moving points.
     """
 
     def __init__(
@@ -211,6 +245,7 @@ class SphereCollisionCost:
         geometry: str = "sphere",
         arm_links: bool = False,
         arm_margin: float = 0.015,
+        first_step: int = 0,
     ):
         self.offsets, self.radii = end_effector_spheres(geometry, sphere_radius)
         self.placed = _Placed()
@@ -219,6 +254,7 @@ class SphereCollisionCost:
             raise ValueError(f"poses_in_world: expected a callable for geometry {geometry!r} or arm_links, got None")
         self.arm = ArmLinkSpheres() if arm_links else None
         self.arm_margin = arm_margin
+        self.first_step = first_step
         self.geometry = geometry
         self.clearance = sphere_radius + safety_margin
         self.safety_margin = safety_margin
@@ -232,7 +268,8 @@ class SphereCollisionCost:
             positions = self.positions_in_metres(tau)
             if point_cloud.points.shape[1] == 0:
                 return positions.sum(dim=(1, 2)) * 0.0
-            distance = nearest_obstacle_distance(positions, point_cloud, within=self.clearance)
+            steps = self._steps(positions.shape[1], point_cloud)
+            distance = nearest_obstacle_distance(positions, point_cloud, within=self.clearance, steps=steps)
             cost = torch.relu(self.clearance - distance).sum(dim=-1)
         else:
             cost = self.penetration(poses, point_cloud, self.safety_margin).sum(dim=(1, 2))
@@ -240,13 +277,22 @@ class SphereCollisionCost:
             return cost
         return cost + self.arm_penetration(poses, point_cloud, self.arm_margin).sum(dim=(1, 2))
 
-    def penetration(self, poses: Tensor, point_cloud: PointCloud, margin: float) -> Tensor:
-        """(B, M, 9) world poses -> (B, M, S): how far (m) each sphere, grown by `margin`, enters the cloud."""
+    def _steps(self, count: int, point_cloud: PointCloud, per_waypoint: int = 1, spheres: int = 1) -> Tensor | None:
+        """The control periods after the observation of `count` poses (None for a cloud that does not move)."""
+        if point_cloud.motion is None:
+            return None
+        return (waypoint_steps(count, per_waypoint, spheres) + self.first_step).clamp(min=0)
+
+    def penetration(self, poses: Tensor, point_cloud: PointCloud, margin: float, per_waypoint: int = 1) -> Tensor:
+        """(B, M, 9) world poses -> (B, M, S): how far (m) each sphere, grown by `margin`, enters the cloud.
+        The poses are a plan's from waypoint 0, `per_waypoint` per segment (for a cloud with moving points)."""
         centres = (poses[..., :3].unsqueeze(-2) if self._at_tcp
                    else sphere_centres(poses, self.placed.like("offsets", self.offsets, poses)))
         batch, count, spheres, _ = centres.shape
         radii, reach = self.placed.grown("radii", self.radii, margin, poses)
-        distance = nearest_obstacle_distance(centres.reshape(batch, count * spheres, 3), point_cloud, within=reach)
+        steps = self._steps(count, point_cloud, per_waypoint, spheres)
+        distance = nearest_obstacle_distance(centres.reshape(batch, count * spheres, 3), point_cloud, within=reach,
+                                             steps=steps)
         return torch.relu(radii - distance.view(batch, count, spheres))
 
     def arm_penetration(self, plans: Tensor, point_cloud: PointCloud, margin: float,
@@ -257,10 +303,13 @@ class SphereCollisionCost:
         waypoints, as the check samples the hand's)."""
         centres = self.arm.centres(plans, point_cloud)
         batch, count, spheres, _ = centres.shape
+        per_waypoint = 1
         if segments is not None:
             segments = min(segments, count - 1)
             samples = segments * points_per_segment + 1
             centres = linear_interpolate(centres[:, : segments + 1].flatten(2), samples).view(batch, samples, spheres, 3)
+            per_waypoint = points_per_segment
         radii, reach = self.arm.placed.grown("radii", self.arm.radii, margin, plans)
-        distance = nearest_obstacle_distance(centres.flatten(1, 2), point_cloud, within=reach)
+        steps = self._steps(centres.shape[1], point_cloud, per_waypoint, spheres)
+        distance = nearest_obstacle_distance(centres.flatten(1, 2), point_cloud, within=reach, steps=steps)
         return torch.relu(radii - distance.view(batch, -1, spheres))

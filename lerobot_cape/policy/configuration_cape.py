@@ -15,6 +15,7 @@ from lerobot.optim.schedulers import CosineAnnealingWithWarmupSchedulerConfig
 
 from lerobot_cape.constants import ACTION, OBS_GOAL, OBS_STATE, POSE_DIM
 from lerobot_cape.policy.collision_cost import COLLISION_GEOMETRIES
+from lerobot_cape.policy.motion import validate_motion_settings
 
 PLANNERS = ("cape", "mpd", "mpd_refine", "dp_guidance")
 PRIOR_RESAMPLINGS = ("interpolate", "pad")
@@ -167,6 +168,16 @@ class CapeConfig(PreTrainedConfig):
     # epsilon (m) of the link spheres: their fit already exceeds the hulls, so a small margin suffices.
     arm_margin: float = 0.015
 
+    # --- Beyond the paper: moving obstacles (time-indexed guidance, `lerobot_cape.policy.motion`) ---
+    # "none" (the paper's static cost) or "point_identity": each cloud row's velocity from the previous
+    # cloud's same row (tracked surface points only, not a camera's cloud); each waypoint is then checked
+    # against where the points will be when the arm gets there.
+    obstacle_motion: str = "none"
+    # Seconds the moving points are extrapolated at most (linearly: an obstacle that turns is not predicted).
+    motion_horizon_s: float = 1.0
+    # Seconds between successive observations, one waypoint each: the benchmark env's 10 Hz.
+    control_period_s: float = 0.1
+
     # --- Execution: what inference accepts ---
     # A goal farther than this (m) outside the training positions' box is refused: the network never saw it.
     workspace_margin: float = 0.05
@@ -223,6 +234,7 @@ class CapeConfig(PreTrainedConfig):
             raise ValueError(f"arm_links: expected true or false, got {self.arm_links!r}")
         if not self.arm_margin >= 0:
             raise ValueError(f"arm_margin: expected a margin >= 0 m, got {self.arm_margin!r}")
+        validate_motion_settings(self.obstacle_motion, self.motion_horizon_s, self.control_period_s)
         for name in ("plan_candidates", "escalation_candidates", "prior_check_waypoints",
                      "prior_check_points_per_segment"):
             value = getattr(self, name)

@@ -15,6 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_cape.policy import work
+from lerobot_cape.policy.motion import ObstacleMotion, space_time_coordinates, space_time_points
 from lerobot_cape.policy.nearest import NearestPointIndex
 
 
@@ -107,6 +108,12 @@ class PointCloud:
     index: NearestPointIndex | None = field(default=None, repr=False, compare=False)
     arm_joints: Tensor | None = None  # (B, 7) rad
     arm_paths: dict = field(default_factory=dict, repr=False, compare=False)
+    # The moving points and their velocities (`policy.motion`, obstacle_motion): None, every point static.
+    motion: ObstacleMotion | None = field(default=None, repr=False, compare=False)
+    # The clouds the moving points make `ahead` control periods later, each with its own index (`at`).
+    ahead: dict = field(default_factory=dict, repr=False, compare=False)
+    # (cloud, k): this cloud is that one with each row repeated k times, whose time-indexed parts it repeats.
+    repeat_of: tuple | None = field(default=None, repr=False, compare=False)
     # Whether any row has a real point, and every row, each read once from the mask (a host synchronisation
     # on a GPU), not at every cost evaluation.
     real_points: bool | None = field(default=None, repr=False, compare=False)
@@ -126,6 +133,35 @@ class PointCloud:
         if self.real_points_in_every_row is None:
             self.real_points_in_every_row = bool(self.mask.any(dim=1).all())
         return self.real_points_in_every_row
+
+    def space_time(self) -> PointCloud:
+        """The moving points at every whole period ahead, as one cloud in space-time (`policy.motion`)."""
+        if "space_time" not in self.ahead:
+            self.ahead["space_time"] = self._part(
+                lambda cloud: PointCloud(*space_time_points(cloud.motion, cloud.points, cloud.mask)),
+                lambda cloud: cloud.space_time())
+        return self.ahead["space_time"]
+
+    def space_time_coordinates(self) -> Tensor:
+        """(K + 1,) the time coordinates of `space_time`'s periods 0..K."""
+        return space_time_coordinates(self.motion)
+
+    def static_part(self) -> PointCloud:
+        """The cloud without its moving points."""
+        if "static" not in self.ahead:
+            self.ahead["static"] = self._part(
+                lambda cloud: PointCloud(cloud.points, cloud.mask.bool() & ~cloud.motion.moving),
+                lambda cloud: cloud.static_part())
+        return self.ahead["static"]
+
+    def _part(self, make, of_original) -> PointCloud:
+        """A part of this cloud: made, or for a repeated cloud the original's part repeated (sharing its trees)."""
+        if self.repeat_of is None:
+            return make(self)
+        original, k = self.repeat_of
+        part = of_original(original)
+        return PointCloud(part.points.repeat_interleave(k, dim=0), part.mask.repeat_interleave(k, dim=0),
+                          index=part.nearest_index().repeated(k))
 
     def same_points(self, points: Tensor, mask: Tensor, **kwargs) -> PointCloud:
         """Another view of this observation's cloud (`points`, `mask`: these, copied or repeated), sharing
@@ -161,7 +197,8 @@ def guidance_gradient(mu: Tensor, cost: GuidanceCost, point_cloud: PointCloud) -
         # Tensors made under inference mode cannot be saved for backward: work on copies.
         cloud = point_cloud.same_points(point_cloud.points.clone(), point_cloud.mask.clone(),
                                         index=point_cloud.nearest_index(), arm_joints=point_cloud.arm_joints,
-                                        arm_paths=point_cloud.arm_paths)
+                                        arm_paths=point_cloud.arm_paths, motion=point_cloud.motion,
+                                        ahead=point_cloud.ahead, repeat_of=point_cloud.repeat_of)
         (gradient,) = torch.autograd.grad(cost(tau, cloud).sum(), tau)
     work.count("cost_gradients")
     return gradient

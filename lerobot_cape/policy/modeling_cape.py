@@ -29,6 +29,7 @@ from lerobot_cape.policy.inputs import (
     validate_joints,
     validate_observation,
 )
+from lerobot_cape.policy.motion import ObstacleMotion, PointIdentityMotion, moving_points
 from lerobot_cape.policy.planning import (
     EscalationLadder,
     GuidedDenoiser,
@@ -117,6 +118,7 @@ class CapePolicy(PreTrainedPolicy):
 
     def reset(self) -> None:
         self._history: deque[Tensor] = deque(maxlen=self.config.history_length)
+        self._motion = PointIdentityMotion() if self.config.obstacle_motion != "none" else None
         check = self.model.prior_quality_check()
         self._planner = RecedingHorizonPlanner(
             method=self.config.planner,
@@ -289,7 +291,23 @@ class CapePolicy(PreTrainedPolicy):
             history.append(state)
         context = TaskContext(start=state, goal=goal, history=torch.stack(list(history), dim=1))
         joints = validate_joints(batch, len(state)).to(dtype) if self.config.arm_links else None
-        return context, PointCloud(points=cloud, mask=mask, arm_joints=joints)
+        return context, PointCloud(points=cloud, mask=mask, arm_joints=joints,
+                                   motion=self._obstacle_motion(cloud, mask, since_last_call))
+
+    def _obstacle_motion(self, cloud: Tensor, mask: Tensor, since_last_call: Tensor | list | None
+                         ) -> ObstacleMotion | None:
+        """The cloud's moving points and velocities (`obstacle_motion`), None when off or nothing moves. The
+        time since the previous observation is a control period per state the history gained."""
+        if self._motion is None:
+            return None
+        if since_last_call is None:
+            periods = [1.0] * len(cloud)
+        elif isinstance(since_last_call, Tensor):
+            periods = [since_last_call.shape[1] + 1.0] * len(cloud)
+        else:  # None: no period passed (the state replaces the newest entry)
+            periods = [0.0 if e is None else len(e) + 1.0 for e in since_last_call]
+        elapsed = torch.tensor(periods, dtype=cloud.dtype, device=cloud.device) * self.config.control_period_s
+        return moving_points(self.config, mask, self._motion.update(cloud, mask, elapsed))
 
     def generate_model_card(
         self,
@@ -342,6 +360,8 @@ class CapePolicy(PreTrainedPolicy):
             f"| arm links in the cost | {c.arm_links} (margin {c.arm_margin} m) |\n"
             f"| plans from noise, best of K | {c.plan_candidates} |\n"
             f"| prior-quality check | {_check_summary(c)} |\n"
+            f"| obstacle motion | `{c.obstacle_motion}` (extrapolated up to {c.motion_horizon_s} s, "
+            f"{c.control_period_s} s per waypoint) |\n"
             f"\nGuidance convention: {_guidance_convention(c)}\n"
         )
 

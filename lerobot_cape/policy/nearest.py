@@ -61,7 +61,9 @@ class NearestPointIndex:
             points = self._points[self._device_rows].to(centres.dtype)
             mask = self._mask[self._device_rows]
             far = torch.where(mask.unsqueeze(-1), points, torch.full_like(points, _FAR))
-            distance, nearest = torch.cdist(centres.detach(), far).min(dim=-1)
+            # Not the matrix-product form: a space-time cloud's large time coordinates would cancel its digits.
+            distance, nearest = torch.cdist(centres.detach(), far,
+                                            compute_mode="donot_use_mm_for_euclid_dist").min(dim=-1)
             return nearest if within is None else torch.where(distance < within, nearest, -1)
         queries = centres.detach().to(torch.float64).numpy()
         # A non-finite query (a diverged plan) keeps index 0: its distance, recomputed from the query itself,

@@ -205,7 +205,9 @@ def repeat_cloud(point_cloud: PointCloud, k: int) -> PointCloud:
     return point_cloud.same_points(point_cloud.points.repeat_interleave(k, dim=0),
                                    point_cloud.mask.repeat_interleave(k, dim=0),
                                    index=point_cloud.nearest_index().repeated(k),
-                                   arm_joints=None if joints is None else joints.repeat_interleave(k, dim=0))
+                                   arm_joints=None if joints is None else joints.repeat_interleave(k, dim=0),
+                                   motion=None if point_cloud.motion is None else point_cloud.motion.repeated(k),
+                                   repeat_of=None if point_cloud.motion is None else (point_cloud, k))
 
 
 def repeat_candidates(context: TaskContext, point_cloud: PointCloud, k: int) -> tuple[TaskContext, PointCloud]:
@@ -249,7 +251,7 @@ class PriorQualityCheck:
         """(B, M, S) overlaps (m) of the end-effector's spheres at the M samples along the first `segments`
         segments, and with `arm_links` those of the link spheres along the segments that have links."""
         samples = self.along_segments(tau, segments)
-        overlaps = [self.cost.penetration(samples, point_cloud, self.margin)]
+        overlaps = [self.cost.penetration(samples, point_cloud, self.margin, self.points_per_segment)]
         if self.cost.arm is not None:
             overlaps.append(self.cost.arm_penetration(self.poses_in_world(tau), point_cloud, self.margin, segments,
                                                       self.points_per_segment))

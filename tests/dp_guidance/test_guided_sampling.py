@@ -100,3 +100,28 @@ def test_chi_counts_on_capes_schedule_of_25_steps():
     assert CapeDPGuidanceConfig.from_diffusion_config(DiffusionConfig()).guided_timesteps == 20
     with pytest.raises(ValueError, match="guidance_space: expected one of"):
         CapeDPGuidanceConfig.from_diffusion_config(_tiny_diffusion_config(), guidance_space="joint")
+
+
+def test_with_obstacle_motion_the_chunk_is_guided_against_where_the_points_will_be(stock_policy):
+    guided = _guided(stock_policy, guidance_scale=1.0, guidance_space="metric", chi=25,
+                     obstacle_motion="point_identity", motion_horizon_s=1.0)
+    guided.reset()
+    points = torch.tensor([[[0.5, 0.0, 0.1], [0.3, 0.3, 0.1]]])
+    mask = torch.ones(1, 2)
+    guided.observe_obstacles(_batch(points, mask))
+    moved = points + torch.tensor([[[0.02, 0.0, 0.0], [0.0, 0.0, 0.0]]])  # 0.2 m/s along x, one point still
+    guided.observe_obstacles(_batch(moved, mask))
+    noise = torch.randn(1, 16, 9, generator=torch.Generator().manual_seed(1))
+    _chunk(guided, _batch(moved, mask), noise)
+    motion = guided.diffusion.point_cloud.motion
+    assert motion is not None and motion.moving.tolist() == [[True, False]]
+    torch.testing.assert_close(motion.velocities[0, 0], torch.tensor([0.2, 0.0, 0.0]))
+    # The chunk's action j is j - (n_obs_steps - 1) periods from the observation (action 1 is now).
+    cost = guided.diffusion.collision_cost
+    assert cost.first_step == 1 - guided.config.n_obs_steps
+    # Without obstacle_motion the policy reads no motion at all.
+    static = _guided(stock_policy, guidance_scale=1.0)
+    static.reset()
+    static.observe_obstacles(_batch(points, mask))
+    _chunk(static, _batch(moved, mask), noise)
+    assert static.diffusion.point_cloud.motion is None

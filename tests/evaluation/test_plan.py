@@ -1,10 +1,18 @@
 """The comparison runs every method on identical episodes, and the report accounts for all of them."""
 
+import json
+
 import pytest
 
 from lerobot_cape.evaluation.methods import METHODS, TABLE_CELLS
 from lerobot_cape.evaluation.report import summarise, table_one
-from lerobot_cape.evaluation.reproduce import choose_figure_episode, figure_jobs, plan_jobs, spread_episodes
+from lerobot_cape.evaluation.reproduce import (
+    choose_figure_episode,
+    figure_jobs,
+    plan_jobs,
+    resolve_config,
+    spread_episodes,
+)
 
 
 def test_a_full_cell_covers_every_benchmark_episode_once():
@@ -116,3 +124,13 @@ def test_extended_rows_use_the_limited_regime_geometry_on_wrist_cells_and_the_pa
         assert "arm_margin" not in settings[(method, "medium_wrist")]
     for task in ("medium_full", "medium_wrist"):
         assert settings[("CAPE (paper)", task)] == METHODS["CAPE (paper)"]
+
+
+def test_every_job_of_the_full_run_has_a_distinct_name_short_enough_for_a_file():
+    jobs = plan_jobs(json.loads(resolve_config("reproduce_full").read_text()))
+    names = [job.name for job in jobs]
+    assert len(set(names)) == len({(j.study, j.method, j.task, tuple(sorted(j.settings.items())), j.tag,
+                                     tuple(sorted(j.latency.items()))) for j in jobs})
+    assert max(len(name) for name in names) <= 200  # + ".jsonl" or a video's suffix stays under 255 bytes
+    long = next(job for job in jobs if len(job.name) == 200)
+    assert long.name.startswith(f"{long.study}-{long.method}-{long.task}-")  # still readable

@@ -11,6 +11,7 @@ from lerobot.envs.factory import make_env_config
 from lerobot_cape.evaluation.methods import (
     EXTENDED_INFERENCE,
     METHODS,
+    MOVING_OBSTACLE_INFERENCE,
     PAPER_INFERENCE,
     TABLE_CELLS,
     effective_settings,
@@ -75,6 +76,9 @@ def test_wrist_rows_plan_without_the_arm_links_and_full_rows_with_them(main_job_
         effective = _effective(main_job_checkpoint, job)
         extended = job.method != "CAPE (paper)"
         assert effective["arm_links"] is (extended and not job.task.endswith("_wrist")), (job.method, job.task)
+        # A camera's cloud has no rows that stay the same point: the wrist rows read no motion from it.
+        full = extended and not job.task.endswith("_wrist")
+        assert effective["obstacle_motion"] == (MOVING_OBSTACLE_INFERENCE["obstacle_motion"] if full else "none")
         if extended:
             assert effective["plan_candidates"] == EXTENDED_INFERENCE["plan_candidates"]
 

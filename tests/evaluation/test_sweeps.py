@@ -64,6 +64,21 @@ def test_the_mpd_and_ompl_sweeps_cover_their_grids_on_every_cell():
     assert len({job.name for job in jobs}) == len(jobs) == 27  # one file per point and task
 
 
+def test_a_sweep_runs_its_rows_without_the_settings_it_names_and_the_mpd_sweep_without_the_obstacles_motion():
+    config = _config("sweep_mpd")
+    for job in plan_jobs(config):
+        assert "obstacle_motion" not in job.settings and "motion_horizon_s" not in job.settings
+    # Without `without` the same rows carry time-indexed guidance in the full regime.
+    for sweep in config["sweeps"].values():
+        del sweep["without"]
+    settings = {(job.method, job.task): job.settings for job in plan_jobs(config)}
+    assert settings[("MPD+Refine", "crossing_full")]["obstacle_motion"] == "point_identity"
+    assert "obstacle_motion" not in settings[("MPD+Refine", "medium_wrist")]
+    config["sweeps"]["mpd"]["without"] = "obstacle_motion"
+    with pytest.raises(ValueError, match="sweeps.mpd.without: expected a list of setting names, got 'obstacle_motion'"):
+        plan_jobs(config)
+
+
 def test_a_sweep_runs_on_validation_layouts_only():
     config = {**_config("sweep_ompl"), "env": {"layout_split": "eval"}}
     with pytest.raises(ValueError, match="env.layout_split: a config with sweeps runs on validation layouts only"):
