@@ -110,7 +110,7 @@ class PointCloud:
     arm_paths: dict = field(default_factory=dict, repr=False, compare=False)
     # The moving points and their velocities (`policy.motion`, obstacle_motion): None, every point static.
     motion: ObstacleMotion | None = field(default=None, repr=False, compare=False)
-    # The clouds the moving points make `ahead` control periods later, each with its own index (`at`).
+    # The clouds made from `motion` (its static part, its space-time cloud), each with its own index.
     ahead: dict = field(default_factory=dict, repr=False, compare=False)
     # (cloud, k): this cloud is that one with each row repeated k times, whose time-indexed parts it repeats.
     repeat_of: tuple | None = field(default=None, repr=False, compare=False)

@@ -17,7 +17,7 @@ planned again with fresher clouds before the arm reaches them.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -72,18 +72,14 @@ class PointIdentityMotion:
 
 @dataclass
 class ObstacleMotion:
-    """A cloud split into its static points and its moving ones with their velocities, and the moving
-    points where they will be after a number of control periods (`ahead`), each made once and kept."""
+    """Which of a cloud's points move, at what velocity, and how far ahead the cost extrapolates them (the
+    clouds made from it are kept with the cloud: `PointCloud.static_part`, `PointCloud.space_time`)."""
 
     moving: Tensor  # (B, P) bool: real points with a velocity
     velocities: Tensor  # (B, P, 3) m/s
     period_s: float  # seconds per waypoint (the control period)
     horizon_s: float  # extrapolation stops here
     keep_now: bool = False  # the moving points also where they are now, at every waypoint
-    _ahead: dict = field(default_factory=dict, repr=False)
-
-    def any_moving(self) -> bool:
-        return bool(self.moving.any())
 
     def repeated(self, k: int) -> ObstacleMotion:
         return ObstacleMotion(self.moving.repeat_interleave(k, dim=0),
