@@ -300,10 +300,14 @@ def planner_kind_of(planner: str) -> str:
 
 
 def replan_interval(policy) -> int | None:
-    """Control periods of a chunk executed before the policy asks for the next (None: it plans once)."""
+    """Control periods of a chunk executed before the policy asks for the next (None: it plans once): the
+    policy's own `replan_period()` where it has one (CAPE's schedule can follow the cloud), else its m or
+    n_action_steps."""
     config = policy.config
     if getattr(config, "planner", None) == "mpd":
         return None
+    if callable(getattr(policy, "replan_period", None)):
+        return int(policy.replan_period())
     for name in ("m", "n_action_steps"):
         value = getattr(config, name, None)
         if value is not None:
@@ -382,7 +386,6 @@ class RealTimeExecutor:
         kind = planner_kind(policy)
         if self.settings.model is not None:
             self.settings.model.require(kind, type(policy).__name__)
-        interval = None if kind == WAYPOINT else replan_interval(policy)
         logs_states = kind == RTC and "executed_states" in inspect.signature(policy.predict_action_chunk).parameters
         policy.reset()
         observation, info = env.reset(seed=[seed], options={NEW_ROLLOUT_OPTION: True})
@@ -421,7 +424,8 @@ class RealTimeExecutor:
                 takeover, committed = pending
                 pending = None
                 arrival_period = -(-takeover // substeps)  # the first boundary at or after the arrival
-                if kind != WAYPOINT:
+                if kind != WAYPOINT:  # the interval the policy asks for after this plan
+                    interval = replan_interval(policy)
                     next_call = None if interval is None else max(committed.origin + interval, arrival_period)
                 segments.append((takeover - start, *committed.target(period)))
                 if takeover == start:

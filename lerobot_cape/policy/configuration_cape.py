@@ -177,6 +177,15 @@ class CapeConfig(PreTrainedConfig):
     motion_horizon_s: float = 1.0
     # Seconds between successive observations, one waypoint each: the benchmark env's 10 Hz.
     control_period_s: float = 0.1
+    # m and delta while the cloud shows moving points (None: `m`, `delta` throughout): re-plan more often,
+    # from more noise, only while something moves, and plan as cheaply as the static scenes allow otherwise.
+    moving_m: int | None = None
+    moving_delta: int | None = None
+
+    # --- Execution: how the network runs ---
+    # At inference the U-Net runs as a TorchScript trace (`unet.TracedUNet`): the same outputs bit for bit,
+    # less interpreter overhead per pass (the network is small, so overhead is most of its time at batch 1).
+    trace_network: bool = True
 
     # --- Execution: what inference accepts ---
     # A goal farther than this (m) outside the training positions' box is refused: the network never saw it.
@@ -230,11 +239,14 @@ class CapeConfig(PreTrainedConfig):
             raise ValueError(
                 f"collision_geometry: expected one of {COLLISION_GEOMETRIES}, got {self.collision_geometry!r}"
             )
+        if not isinstance(self.trace_network, bool):
+            raise ValueError(f"trace_network: expected true or false, got {self.trace_network!r}")
         if not isinstance(self.arm_links, bool):
             raise ValueError(f"arm_links: expected true or false, got {self.arm_links!r}")
         if not self.arm_margin >= 0:
             raise ValueError(f"arm_margin: expected a margin >= 0 m, got {self.arm_margin!r}")
         validate_motion_settings(self.obstacle_motion, self.motion_horizon_s, self.control_period_s)
+        self._validate_moving_schedule()
         for name in ("plan_candidates", "escalation_candidates", "prior_check_waypoints",
                      "prior_check_points_per_segment"):
             value = getattr(self, name)
@@ -319,6 +331,17 @@ class CapeConfig(PreTrainedConfig):
         if self.scheduler_warmup_steps is None:
             return None
         return CosineAnnealingWithWarmupSchedulerConfig(num_warmup_steps=self.scheduler_warmup_steps)
+
+    def _validate_moving_schedule(self) -> None:
+        for name, value, low, high in (("moving_m", self.moving_m, 1, self.horizon - 2),
+                                       ("moving_delta", self.moving_delta, 1, self.num_diffusion_steps)):
+            if value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+                raise ValueError(f"{name}: expected null or an integer in {low}..{high}, got {value!r}")
+            if self.obstacle_motion == "none":
+                raise ValueError(f"{name}: expected null with obstacle_motion 'none' (the cloud's estimated motion "
+                                 f"is what switches to it), got {value!r}")
 
     def validate_features(self) -> None:
         expected = {OBS_STATE: self.input_features, OBS_GOAL: self.input_features, ACTION: self.output_features}

@@ -39,7 +39,7 @@ from lerobot_cape.policy.planning import (
     without_padding,
 )
 from lerobot_cape.policy.trajectory import sample_start_points
-from lerobot_cape.policy.unet import ContextEncoder, TemporalUNet
+from lerobot_cape.policy.unet import ContextEncoder, TemporalUNet, TracedUNet
 
 # LeRobot's min-max normaliser replaces a zero range by this epsilon; the inverse here must match it.
 _MIN_MAX_EPS = 1e-8
@@ -126,6 +126,8 @@ class CapePolicy(PreTrainedPolicy):
             horizon=self.config.horizon,
             m=self.config.m,
             delta=self.config.delta,
+            moving_m=self.config.moving_m,
+            moving_delta=self.config.moving_delta,
             prior_resampling=self.config.prior_resampling,
             plan_candidates=self.config.plan_candidates,
             check=check,
@@ -238,6 +240,12 @@ class CapePolicy(PreTrainedPolicy):
                 self.model.unnormalize(context.start), self.model.unnormalize(context.goal)
             )
         return self._planner.next_target(context, point_cloud)
+
+    def replan_period(self) -> int:
+        """Waypoints of the current plan to execute before the next call: m, or `moving_m` while the last
+        observed cloud showed moving points (what an executor that schedules the calls asks, e.g.
+        `evaluation.realtime`; `select_action` keeps this schedule itself)."""
+        return self.config.m if self._planner.current_m is None else self._planner.current_m
 
     def planned_trajectory(self) -> Tensor | None:
         """The current plan (B, N, 9) in world units (metres + 6-D rotation), None before the first plan."""
@@ -362,6 +370,7 @@ class CapePolicy(PreTrainedPolicy):
             f"| prior-quality check | {_check_summary(c)} |\n"
             f"| obstacle motion | `{c.obstacle_motion}` (extrapolated up to {c.motion_horizon_s} s, "
             f"{c.control_period_s} s per waypoint) |\n"
+            f"| m, delta while points move | {_moving_schedule(c)} |\n"
             f"\nGuidance convention: {_guidance_convention(c)}\n"
         )
 
@@ -372,6 +381,14 @@ def _guidance_convention(c: CapeConfig) -> str:
                 "along every axis.")
     return (f"normalized (the paper's and MPD's): the step -{c.guidance_scale} * grad L is taken on the "
             "min-max-normalised trajectory, so its size in metres depends on the dataset's workspace box.")
+
+
+def _moving_schedule(c: CapeConfig) -> str:
+    if c.moving_m is None and c.moving_delta is None:
+        return "as above"
+    m = c.m if c.moving_m is None else c.moving_m
+    delta = c.delta if c.moving_delta is None else c.moving_delta
+    return f"m {m}, delta {delta}"
 
 
 def _check_summary(c: CapeConfig) -> str:
@@ -504,6 +521,7 @@ class CapeModel(nn.Module):
             heads=config.attention_heads,
             step_dim=config.time_embed_dim,
         )
+        self.traced_unet = TracedUNet(self.unet)  # a plain attribute: not a module, not in the state dict
         self.schedule = DiffusionSchedule(
             config.num_diffusion_steps, config.beta_start, config.beta_end, config.max_beta
         )
@@ -554,7 +572,9 @@ class CapeModel(nn.Module):
         if isinstance(t, int):
             t = torch.full((tau.shape[0],), t, device=tau.device, dtype=torch.long)
         if context.network_context is not None:
-            return self.unet(tau, t, context.network_context)
+            # The trace for planning (no autograd through the network), the module itself otherwise.
+            traced = self.config.trace_network and not torch.is_grad_enabled()
+            return (self.traced_unet if traced else self.unet)(tau, t, context.network_context)
         return self.unet(tau, t, self.context_encoder(context.start, context.goal, context.history))
 
     def condition(self, context: TaskContext) -> TaskContext:

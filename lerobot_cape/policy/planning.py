@@ -411,6 +411,9 @@ class RecedingHorizonPlanner:
             apart.
         first_plan_rungs / refinement_rungs: escalation rungs climbed at each of those calls (0: the
             check did not fire), recorded only when `check` is set.
+        moving_m / moving_delta: m and delta while the cloud shows moving points (`PointCloud.motion`; None:
+            `m`, `delta`); `schedule` picks them at every call. moving_m is every re-planning planner's
+            period, moving_delta CAPE's noise level.
     """
 
     method: str
@@ -428,6 +431,20 @@ class RecedingHorizonPlanner:
     refinement_wall_times: list[float] = field(default_factory=list)
     first_plan_rungs: list[int] = field(default_factory=list)
     refinement_rungs: list[int] = field(default_factory=list)
+    moving_m: int | None = None
+    moving_delta: int | None = None
+    # The m of the last observation's schedule: how many waypoints of the current plan run before the next call.
+    current_m: int | None = None
+
+    def schedule(self, point_cloud: PointCloud) -> tuple[int, int]:
+        """(m, delta) for this observation: the moving ones where its cloud has moving points."""
+        if point_cloud.motion is None:
+            m, delta = self.m, self.delta
+        else:
+            m = self.m if self.moving_m is None else self.moving_m
+            delta = self.delta if self.moving_delta is None else self.moving_delta
+        self.current_m = m
+        return m, delta
 
     @property
     def needs_first_plan(self) -> bool:
@@ -438,7 +455,7 @@ class RecedingHorizonPlanner:
         if self.tau_0 is None:
             self.tau_0 = self._timed(self.first_plan_wall_times, self._first_plan, context, point_cloud)
             self.next_waypoint = 1
-        elif self.next_waypoint > self.m and self.method != "mpd":
+        elif self.next_waypoint > self.schedule(point_cloud)[0] and self.method != "mpd":
             self.tau_0 = self._timed(self.refinement_wall_times, self._replan, context, point_cloud)
             self.next_waypoint = 1
         target = self.tau_0[:, min(self.next_waypoint, self.horizon - 1)]
@@ -455,21 +472,23 @@ class RecedingHorizonPlanner:
         when there is a previous plan, the other planners (and CAPE's first plan) plan from noise with
         the prefix clamped; best-of-K, the check and the escalation ladder apply as in `next_target`.
         """
-        prefix = self.committed_prefix(context, delay, left_over)
+        m, delta = self.schedule(point_cloud)
+        prefix = self.committed_prefix(context, delay, left_over, m)
         first = self.tau_0 is None
         begin = time.perf_counter()
         if self.method == "cape" and prefix.prior is not None:
-            tau = refine_with_committed_prefix(self.denoiser, prefix, self.delta, context, point_cloud)
+            tau = refine_with_committed_prefix(self.denoiser, prefix, delta, context, point_cloud)
         else:
             prefix = CommittedPrefix(prefix.waypoints)  # a plan from noise has no prior to re-noise
             tau = self._from_noise(context, point_cloud, prefix)
         rungs = self.first_plan_rungs if first else self.refinement_rungs
-        tau = self._escalated(tau, rungs, context, point_cloud, tau_prior=None, prefix=prefix)
+        tau = self._escalated(tau, rungs, context, point_cloud, tau_prior=None, executed=m, prefix=prefix)
         (self.first_plan_wall_times if first else self.refinement_wall_times).append(time.perf_counter() - begin)
         self.tau_0, self.next_waypoint = tau, 1
         return tau
 
-    def committed_prefix(self, context: TaskContext, delay: int, left_over: Tensor | None) -> CommittedPrefix:
+    def committed_prefix(self, context: TaskContext, delay: int, left_over: Tensor | None,
+                         m: int | None = None) -> CommittedPrefix:
         """The committed prefix of `delay` waypoints and the prior behind it, per environment.
 
         `left_over` (B, T, d) (or None: nothing queued, the arm holds still) is what is queued for the
@@ -477,15 +496,17 @@ class RecedingHorizonPlanner:
         that is a slice of the current plan continues along it (the robot's queue holds the whole
         chunk, the left-over may be cut short); where the queue runs out the arm holds its last target.
         The previous plan is the current plan (without a left-over: after m executed waypoints, as
-        Algorithm 2 re-plans), else a left-over of another origin; with neither the prior is None.
+        Algorithm 2 re-plans; `m` None: the planner's), else a left-over of another origin; with neither
+        the prior is None.
         """
+        m = self.m if m is None else m
         waypoints, priors = [], []
         for b in range(len(context.start)):
             start, goal = context.start[b], context.goal[b]
             plan = None if self.tau_0 is None else self.tau_0[b]
             if left_over is None:
                 queued = start.new_zeros(0, start.shape[-1])
-                rest = None if plan is None else plan[self.m + 1 : -1]
+                rest = None if plan is None else plan[m + 1 : -1]
             else:
                 queued = without_padding(left_over[b])
                 offset = None if plan is None else offset_in(plan[1:], queued)
@@ -523,12 +544,15 @@ class RecedingHorizonPlanner:
         context: TaskContext,
         point_cloud: PointCloud,
         tau_prior: Tensor | None,
+        executed: int | None = None,
         prefix: CommittedPrefix | None = None,
     ) -> Tensor:
+        """The ladder climbed where the check fires; `executed`: waypoints of `tau_prior` executed (None: m)."""
         if self.ladder is None:
             return tau
         tau, climbed = self.ladder.climb(
-            tau, self.denoiser, context, point_cloud, tau_prior, self.m, self.prior_resampling,
+            tau, self.denoiser, context, point_cloud, tau_prior, self.m if executed is None else executed,
+            self.prior_resampling,
             clamp_goal=self.method != "dp_guidance", prefix=prefix,
         )
         rungs.append(climbed)
@@ -540,10 +564,13 @@ class RecedingHorizonPlanner:
 
     def _replan(self, context: TaskContext, point_cloud: PointCloud) -> Tensor:
         if self.method == "cape":
+            # The waypoints executed since the plan: m, or more where the schedule changed in between.
+            executed, delta = self.next_waypoint - 1, self.schedule(point_cloud)[1]
             tau = prior_seeded_refinement(
-                self.denoiser, self.tau_0, self.m, self.delta, context, point_cloud, self.prior_resampling
+                self.denoiser, self.tau_0, executed, delta, context, point_cloud, self.prior_resampling
             )
-            return self._escalated(tau, self.refinement_rungs, context, point_cloud, tau_prior=self.tau_0)
+            return self._escalated(tau, self.refinement_rungs, context, point_cloud, tau_prior=self.tau_0,
+                                   executed=executed)
         tau = self._from_noise(context, point_cloud)
         return self._escalated(tau, self.refinement_rungs, context, point_cloud, tau_prior=None)
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import math
+import warnings
 
 import torch
 import torch.nn.functional as F  # noqa: N812
@@ -175,3 +177,60 @@ class TemporalUNet(nn.Module):
         attentions = [attention for _, attention, _ in self.down]
         attentions += [self.mid_attention] + [attention for _, attention, _ in self.up]
         return [attention.keys_values(context_tokens) for attention in attentions]
+
+
+class TracedUNet:
+    """A `TemporalUNet`'s inference passes run as a TorchScript trace of it, made on first use.
+
+    Bit for bit the eager network's outputs (the trace replays the same ATen kernels; no fusion on the CPU),
+    for any batch size, and it shares the network's parameters, so in-place updates (training, loading
+    weights) reach it. What it saves is Python's per-module overhead, which at batch 1 is most of a pass of
+    this small network (`examples/refinement_ab.py`). A trace rather than `torch.compile`, whose inductor
+    took over a minute to compile each batch size on a 2-core CPU and does not promise the eager float
+    results, or `torch.export`, whose module ran no faster than eager (docs/configuration.md). A trace is kept per parameter
+    placement (device, dtype, storage), so moving the network traces it again. Not copied with the policy
+    (a deep copy or pickle starts with no trace). A network with forward hooks on it or its layers runs
+    eagerly, so that the hooks see every pass.
+    """
+
+    def __init__(self, unet: TemporalUNet):
+        self.unet = unet
+        self._traces: dict[tuple, torch.jit.ScriptModule] = {}
+
+    def __call__(self, tau: Tensor, t: Tensor, keys_values: ContextKeysValues) -> Tensor:
+        if self._hooked():
+            return self.unet(tau, t, keys_values)  # a trace would run past the hooks
+        parameter = next(self.unet.parameters())
+        key = (parameter.device, parameter.dtype, parameter.data_ptr(), tau.dtype, len(keys_values))
+        if key not in self._traces:
+            self._traces.clear()  # the network moved: the old traces point at its old placement
+            self._traces[key] = self._trace(tau, t, keys_values)
+        return self._traces[key](tau, t, keys_values)
+
+    def _hooked(self) -> bool:
+        """Whether a forward hook watches the network or one of its layers (a user's, or a test's counter)."""
+        if nn.modules.module._global_forward_hooks or nn.modules.module._global_forward_pre_hooks:
+            return True
+        return any(module._forward_hooks or module._forward_pre_hooks for module in self.unet.modules())
+
+    def _trace(self, tau: Tensor, t: Tensor, keys_values: ContextKeysValues) -> torch.jit.ScriptModule:
+        # Example inputs of batch 2 made outside inference mode (a trace cannot keep inference tensors);
+        # batch 2 rather than 1, so that nothing in the trace can specialise on a batch of one.
+        with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
+            # The deprecation notice, and GroupNorm's "more than 1 value per channel" size check read
+            # as a Python bool, which only guards training-mode batch statistics.
+            warnings.simplefilter("ignore", DeprecationWarning)
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
+            example = (
+                torch.zeros(2, *tau.shape[1:], device=tau.device, dtype=tau.dtype),
+                torch.ones(2, device=t.device, dtype=t.dtype),
+                [tuple(torch.zeros(2, *x.shape[1:], device=x.device, dtype=x.dtype) for x in pair)
+                 for pair in keys_values],
+            )
+            return torch.jit.trace(self.unet, example, check_trace=False)
+
+    def __getstate__(self) -> dict:
+        return {"unet": self.unet, "_traces": {}}
+
+    def __deepcopy__(self, memo: dict) -> TracedUNet:
+        return TracedUNet(copy.deepcopy(self.unet, memo))
