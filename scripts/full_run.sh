@@ -15,7 +15,11 @@ export HF_HUB_OFFLINE=1 MUJOCO_GL=egl
 runs="${1:-runs}"
 mkdir -p "$runs"
 cape=.venv/bin/cape-reproduce
-$cape --full --out "$runs/results_full" --train-only
+# The repository's copy of the full run's CAPE training (checkpoints/full_run/cape, where present) saves a new
+# machine its 2-3 hours; a run folder with a training of its own keeps that one.
+adopt=()
+[[ -d checkpoints/full_run/cape ]] && adopt=(--adopt-cape-training checkpoints/full_run/cape)
+$cape --full --out "$runs/results_full" --train-only "${adopt[@]}"
 checkpoint="$runs/results_full/train/checkpoints/last/pretrained_model"
 $cape --config sweep_mpd --out "$runs/results_sweep_mpd" --policy-path "$checkpoint"
 $cape --config sweep_ompl --out "$runs/results_sweep_ompl"

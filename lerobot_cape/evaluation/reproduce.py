@@ -474,6 +474,57 @@ def resume_training(train_dir: Path, steps: int, log_path: Path, stage: str, dat
     return True
 
 
+def adopt_training(source: Path, out: Path, config: dict) -> bool:
+    """Makes `source`, a CAPE training's checkpoint folder made elsewhere (`pretrained_model/` and
+    `training_state/`, as `lerobot-train` saves them: another machine's, a GPU's, or the repository's
+    `checkpoints/full_run/cape`), this run's CAPE training, so that `train` reuses it (or resumes it, where it
+    stopped early and kept its optimizer state). A run that already has a training keeps it (False). One made
+    with other settings than `config["train"]` is refused, naming the setting."""
+    last = out / "train" / "checkpoints" / "last"
+    if trained_steps(out / "train") is not None:
+        print(f"[train] {out / 'train'} has its own training; not adopting {source}", flush=True)
+        return False
+    saved_path = source / "pretrained_model" / "train_config.json"
+    step_path = source / "training_state" / "training_step.json"
+    for path in (saved_path, step_path):
+        if not path.is_file():
+            raise SystemExit(f"--adopt-cape-training {source}: expected a lerobot-train checkpoint folder with "
+                             f"{path.relative_to(source)}, got none")
+    saved, step = json.loads(saved_path.read_text()), int(json.loads(step_path.read_text())["step"])
+    t = config["train"]
+    expected = {"policy.type": "cape", "steps": t["steps"], "seed": t["seed"], "batch_size": t["batch_size"],
+                **t.get("policy", {}),
+                **{f"policy.{key}": value for key, value in checkpoint_inference(config).items()}}
+    for key, value in expected.items():
+        section, _, name = key.rpartition(".")
+        got = (saved.get(section, {}) if section else saved).get(name)
+        if not _same_setting(got, value):
+            raise SystemExit(f"--adopt-cape-training {source}: expected {key} {value!r} (this config's), "
+                             f"got {got!r}")
+    resumable = (source / "training_state" / "optimizer_state.safetensors").is_file()
+    if step > t["steps"] or (step < t["steps"] and not resumable):
+        raise SystemExit(f"--adopt-cape-training {source}: expected a training of {t['steps']} steps, or an "
+                         f"unfinished one with its optimizer state to resume, got step {step}")
+    if last.exists() or last.is_symlink():
+        shutil.move(last, last.with_name(f"last.replaced.{int(time.time())}"))
+    last.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(source, last)
+    print(f"[train] adopted {source} (step {step} of {t['steps']}) as {last}", flush=True)
+    return True
+
+
+def _same_setting(got, expected) -> bool:
+    """A saved config value (JSON: lists for tuples) against a run config's (JSON, or a CLI string)."""
+    if isinstance(expected, (list, tuple)) and isinstance(got, (list, tuple)):
+        return len(got) == len(expected) and all(map(_same_setting, got, expected))
+    if isinstance(expected, float) or isinstance(got, float):
+        try:
+            return float(got) == float(expected)
+        except (TypeError, ValueError):
+            return False
+    return got == expected or str(got).lower() == str(expected).lower()
+
+
 def train(config: dict, out: Path, dataset_root: Path) -> tuple[Path, bool]:
     """The checkpoint `lerobot-train` leaves under `out/train`, and whether it was trained now."""
     train_dir = out / "train"
@@ -754,6 +805,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--train-only", action="store_true",
                         help="make the data and train the checkpoints the config's jobs need, then stop (e.g. the "
                              "full run's, before the baseline sweeps that choose its rows)")
+    parser.add_argument("--adopt-cape-training", type=Path, metavar="DIR",
+                        help="a CAPE training's checkpoint folder made elsewhere (pretrained_model/, training_state/) "
+                             "with this config's train settings: used as this run's training unless --out has one")
     args = parser.parse_args(argv)
     config_path = resolve_config("reproduce_full" if args.full else args.config)
     config = json.loads(config_path.read_text())
@@ -766,6 +820,8 @@ def main(argv: list[str] | None = None) -> None:
     config = {**config, "env": {**config.get("env", {}), "layout_split": split}}
     print(f"[cape-reproduce] config {config_path.name}, {split} layouts: {config.get('description', '')}", flush=True)
 
+    if args.adopt_cape_training is not None:
+        adopt_training(args.adopt_cape_training, args.out, config)
     clock = StageClock(args.out)
     started = time.perf_counter()
     jobs = plan_jobs(config, args.out)  # a bad config fails here, before any training

@@ -11,7 +11,14 @@ from pathlib import Path
 import pytest
 from safetensors.torch import load_file
 
-from lerobot_cape.evaluation.reproduce import make_data, resolve_config, train, train_dp, trained_steps
+from lerobot_cape.evaluation.reproduce import (
+    adopt_training,
+    make_data,
+    resolve_config,
+    train,
+    train_dp,
+    trained_steps,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -110,3 +117,26 @@ def test_train_only_makes_the_checkpoints_and_runs_no_episode(smoke, tmp_path, c
     printed = capsys.readouterr().out
     assert "[train] reusing" in printed and "[train_dp] reusing" in printed and "--train-only" in printed
     assert not (out / "episodes").exists() and not (out / "results.json").exists()
+
+
+def test_a_cape_training_made_elsewhere_is_adopted_reused_and_refused_when_its_settings_differ(smoke, tmp_path):
+    """`cape-reproduce --adopt-cape-training DIR`: another machine's training becomes the run's, which `train`
+    then reuses without training; one of other settings, or a folder that is no checkpoint, is refused by name."""
+    config, out, dataset_root = smoke
+    checkpoint, _ = train(config, out, dataset_root)
+    elsewhere = tmp_path / "elsewhere"
+    shutil.copytree((out / "train" / "checkpoints" / "last").resolve(), elsewhere)
+    run = tmp_path / "run"
+    assert adopt_training(elsewhere, run, config)
+    adopted, trained = train(config, run, dataset_root)
+    assert not trained and trained_steps(run / "train") == config["train"]["steps"]
+    assert _max_difference(_weights(adopted), _weights(checkpoint)) == 0.0
+    assert not adopt_training(elsewhere, run, config)  # the run keeps the training it has
+
+    other_seed = {**config, "train": {**config["train"], "seed": config["train"]["seed"] + 1}}
+    with pytest.raises(SystemExit, match=f"expected seed {config['train']['seed'] + 1} .*got {config['train']['seed']}"):
+        adopt_training(elsewhere, tmp_path / "other", other_seed)
+    shutil.rmtree(elsewhere / "training_state")
+    with pytest.raises(SystemExit, match="expected a lerobot-train checkpoint folder with training_state"):
+        adopt_training(elsewhere, tmp_path / "another", config)
+    assert not (tmp_path / "other" / "train").exists() and not (tmp_path / "another" / "train").exists()
