@@ -38,3 +38,29 @@ def _planned_tcp_waypoints(layout: Layout, pose_index: int, spacing: float = 0.0
 def planned_tcp_waypoints():
     """`planned_tcp_waypoints(layout, pose_index)`: a collision-free TCP path as env actions."""
     return _planned_tcp_waypoints
+
+
+@pytest.fixture
+def assert_same_layout():
+    """Compares a regenerated layout with the shipped one: same structure and integers, floats equal to 1e-9
+    (the inverse kinematics' last bits differ between CPUs' maths libraries: 1e-12 rad seen on an AMD EPYC)."""
+    return _assert_same_layout
+
+
+def _assert_same_layout(actual: Layout, expected: Layout) -> None:
+    def compare(a, b, where):
+        assert type(a) is type(b) or {type(a), type(b)} <= {int, float}, where
+        if isinstance(a, dict):
+            assert a.keys() == b.keys(), where
+            for key in a:
+                compare(a[key], b[key], f"{where}.{key}")
+        elif isinstance(a, list | tuple):
+            assert len(a) == len(b), where
+            for i, (x, y) in enumerate(zip(a, b, strict=True)):
+                compare(x, y, f"{where}[{i}]")
+        elif isinstance(a, float):
+            assert a == pytest.approx(b, abs=1e-9), where
+        else:
+            assert a == b, where
+
+    compare(actual.to_json(), expected.to_json(), f"{expected.scene} {expected.index}")

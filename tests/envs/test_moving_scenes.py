@@ -246,11 +246,11 @@ def test_the_oracle_planner_reaches_the_goal_through_the_moving_obstacles():
     env.close()
 
 
-def test_shipped_layouts_equal_what_the_moving_generator_regenerates():
+def test_shipped_layouts_equal_what_the_moving_generator_regenerates(assert_same_layout):
     from lerobot_cape.envs.moving_layouts import generate_moving_layout
 
     for scene, index in (("crossing", 11), ("late", 8)):  # two of the quickest to draw
-        assert generate_moving_layout(scene, index, "eval").dumps() == get_layout(scene, index, "eval").dumps()
+        assert_same_layout(generate_moving_layout(scene, index, "eval"), get_layout(scene, index, "eval"))
 
 
 def test_build_model_places_moving_obstacles_at_their_start_for_the_planners():

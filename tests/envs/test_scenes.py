@@ -56,27 +56,6 @@ def _size_class_of(obstacle):
     return None
 
 
-def _assert_same_layout(actual: Layout, expected: Layout) -> None:
-    """Same structure and integers, floats equal to 1e-9 (last-bit differences of another CPU's maths)."""
-
-    def compare(a, b, where):
-        assert type(a) is type(b) or {type(a), type(b)} <= {int, float}, where
-        if isinstance(a, dict):
-            assert a.keys() == b.keys(), where
-            for key in a:
-                compare(a[key], b[key], f"{where}.{key}")
-        elif isinstance(a, list | tuple):
-            assert len(a) == len(b), where
-            for i, (x, y) in enumerate(zip(a, b, strict=True)):
-                compare(x, y, f"{where}[{i}]")
-        elif isinstance(a, float):
-            assert a == pytest.approx(b, abs=1e-9), where
-        else:
-            assert a == b, where
-
-    compare(actual.to_json(), expected.to_json(), f"{expected.scene} {expected.index}")
-
-
 def _pyramid_frame(layout: Layout):
     """Apex position, unit axis towards row 3's middle obstacle, unit normal."""
     apex, middle = np.asarray(layout.obstacles[0].position[:2]), np.asarray(layout.obstacles[4].position[:2])
@@ -101,11 +80,11 @@ def test_task_strings_name_a_scene_and_a_regime():
 
 @pytest.mark.parametrize("split", SPLITS)
 @pytest.mark.parametrize("scene", SCENE_NAMES)
-def test_shipped_layouts_equal_what_the_generator_regenerates(scene, split):
+def test_shipped_layouts_equal_what_the_generator_regenerates(scene, split, assert_same_layout):
     # One layout per scene and split (a different index for each scene), to keep CI time small;
     # `cape-make-layouts` rewrites them all.
     index = SCENE_NAMES.index(scene) * 3 % N_LAYOUTS
-    _assert_same_layout(generate_layout(scene, index, split), get_layout(scene, index, split))
+    assert_same_layout(generate_layout(scene, index, split), get_layout(scene, index, split))
 
 
 def test_layout_files_are_what_the_writer_writes_one_layout_per_line(tmp_path):

@@ -185,7 +185,7 @@ def test_the_calibration_command_writes_a_file_the_modelled_mode_reads_and_print
         tiny_cape_checkpoint, tmp_path, capsys):
     out = tmp_path / "calibration.json"
     calibrate_latency.main(["--policy-path", str(tiny_cape_checkpoint), "--methods", "CAPE (paper)",
-                            "--task", TASK, "--episodes", "2", "--max-episode-steps", "6",
+                            "--task", TASK, "--episodes", "2", "--max-episode-steps", "12",
                             "--point-cloud-size", "256", "--out", str(out)])
     printed = capsys.readouterr().out
     assert "in_sample:" in printed and "|modelled/measured - 1| median" in printed

@@ -152,7 +152,7 @@ def test_the_calibration_command_fits_the_dp_and_ompl_rows_unit_costs(tiny_cape_
     out = tmp_path / "calibration.json"
     calibrate_latency.main(["--policy-path", str(tiny_cape_checkpoint), "--dp-policy-path", str(tiny_dp_checkpoint),
                             "--methods", "DP+Guidance,OMPL (true geometry)", "--task", TASK, "--episodes", "3",
-                            "--max-episode-steps", "6", "--point-cloud-size", "256", "--out", str(out)])
+                            "--max-episode-steps", "12", "--point-cloud-size", "256", "--out", str(out)])
     printed = capsys.readouterr().out
     assert "DP+Guidance:" in printed and "OMPL (true geometry):" in printed
     model = LatencySettings.from_config({"mode": "modelled", "calibration": str(out)}).model
@@ -160,6 +160,7 @@ def test_the_calibration_command_fits_the_dp_and_ompl_rows_unit_costs(tiny_cape_
     # (One DP configuration makes the network passes proportional to the calls: the fit may book them as
     # either; the modelled times are what must agree.)
     rows = model.calibration["fit"]["rows"]
+    # 12 control periods an episode, so that a loaded machine's slower calls still leave several per episode.
     assert rows["DP+Guidance"]["calls"] >= 3 and rows["OMPL (true geometry)"]["calls"] == 2  # first: warm-up
     for row in rows.values():
         assert 0.3 < row["modelled_mean_s"] / row["measured_mean_s"] < 3.0
