@@ -505,11 +505,16 @@ def adopt_training(source: Path, out: Path, config: dict) -> bool:
     if step > t["steps"] or (step < t["steps"] and not resumable):
         raise SystemExit(f"--adopt-cape-training {source}: expected a training of {t['steps']} steps, or an "
                          f"unfinished one with its optimizer state to resume, got step {step}")
-    if last.exists() or last.is_symlink():
-        shutil.move(last, last.with_name(f"last.replaced.{int(time.time())}"))
+    # lerobot-train's own layout, checkpoints/<step> and `last` linking to it: a resumed training re-links
+    # `last` at its next save, which fails on a real folder.
+    step_dir = last.parent / f"{step:06d}"
+    for path in (last, step_dir):
+        if path.exists() or path.is_symlink():
+            shutil.move(path, path.with_name(f"{path.name}.replaced.{int(time.time())}"))
     last.parent.mkdir(parents=True, exist_ok=True)
-    shutil.copytree(source, last)
-    print(f"[train] adopted {source} (step {step} of {t['steps']}) as {last}", flush=True)
+    shutil.copytree(source, step_dir)
+    last.symlink_to(step_dir.name)
+    print(f"[train] adopted {source} (step {step} of {t['steps']}) as {step_dir}", flush=True)
     return True
 
 

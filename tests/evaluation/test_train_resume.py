@@ -140,3 +140,20 @@ def test_a_cape_training_made_elsewhere_is_adopted_reused_and_refused_when_its_s
     with pytest.raises(SystemExit, match="expected a lerobot-train checkpoint folder with training_state"):
         adopt_training(elsewhere, tmp_path / "another", config)
     assert not (tmp_path / "other" / "train").exists() and not (tmp_path / "another" / "train").exists()
+
+
+def test_an_unfinished_cape_training_made_elsewhere_is_adopted_and_resumed_to_its_steps(smoke, tmp_path):
+    """What a new machine does with the repository's unfinished checkpoints/full_run/cape: adopt, then resume
+    (lerobot-train re-links `checkpoints/last` at each save, so the adopted folder must be laid out as its own)."""
+    config, out, dataset_root = smoke
+    train(config, out, dataset_root)
+    elsewhere = tmp_path / "elsewhere"
+    shutil.copytree(out / "train" / "checkpoints" / "000002", elsewhere)
+    run = tmp_path / "run"
+    assert adopt_training(elsewhere, run, config)
+    last = run / "train" / "checkpoints" / "last"
+    assert last.is_symlink() and trained_steps(run / "train") == 2
+    resumed, trained = train(config, run, dataset_root)
+    assert trained and trained_steps(run / "train") == config["train"]["steps"] == 4
+    assert (run / "train.resumed.2.log").exists() and last.resolve().name == "000004"
+    assert _max_difference(_weights(resumed), _weights(elsewhere / "pretrained_model")) > 0
