@@ -64,16 +64,16 @@ def test_the_mpd_and_ompl_sweeps_cover_their_grids_on_every_cell():
     assert len({job.name for job in jobs}) == len(jobs) == 27  # one file per point and task
 
 
-def test_a_sweep_runs_its_rows_without_the_settings_it_names_and_the_mpd_sweep_without_the_obstacles_motion():
+def test_the_mpd_sweep_runs_the_rows_as_the_table_and_a_sweep_leaves_out_the_settings_it_names():
     config = _config("sweep_mpd")
-    for job in plan_jobs(config):
-        assert "obstacle_motion" not in job.settings and "motion_horizon_s" not in job.settings
-    # Without `without` the same rows carry time-indexed guidance in the full regime.
-    for sweep in config["sweeps"].values():
-        del sweep["without"]
     settings = {(job.method, job.task): job.settings for job in plan_jobs(config)}
+    # The table's time-indexed guidance in the full regime, none under the wrist camera.
     assert settings[("MPD+Refine", "crossing_full")]["obstacle_motion"] == "point_identity"
     assert "obstacle_motion" not in settings[("MPD+Refine", "medium_wrist")]
+    for sweep in config["sweeps"].values():
+        sweep["without"] = ["obstacle_motion", "motion_horizon_s"]
+    for job in plan_jobs(config):
+        assert "obstacle_motion" not in job.settings and "motion_horizon_s" not in job.settings
     config["sweeps"]["mpd"]["without"] = "obstacle_motion"
     with pytest.raises(ValueError, match="sweeps.mpd.without: expected a list of setting names, got 'obstacle_motion'"):
         plan_jobs(config)
