@@ -187,8 +187,8 @@ class TracedUNet:
     weights) reach it. What it saves is Python's per-module overhead, which at batch 1 is most of a pass of
     this small network (`examples/refinement_ab.py`). A trace rather than `torch.compile`, whose inductor
     took over a minute to compile each batch size on a 2-core CPU and does not promise the eager float
-    results, or `torch.export`, whose module ran no faster than eager (docs/configuration.md). A trace is kept per parameter
-    placement (device, dtype, storage), so moving the network traces it again. Not copied with the policy
+    results, or `torch.export`, whose module ran no faster than eager (docs/configuration.md). A trace is
+    kept per parameter placement (device, dtype, storage), so moving the network traces it again. Not copied with the policy
     (a deep copy or pickle starts with no trace). A network with forward hooks on it or its layers runs
     eagerly, so that the hooks see every pass.
     """
