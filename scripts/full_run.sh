@@ -21,8 +21,10 @@ adopt=()
 [[ -d checkpoints/full_run/cape ]] && adopt=(--adopt-cape-training checkpoints/full_run/cape)
 $cape --full --out "$runs/results_full" --train-only "${adopt[@]}"
 checkpoint="$runs/results_full/train/checkpoints/last/pretrained_model"
-$cape --config sweep_mpd --out "$runs/results_sweep_mpd" --policy-path "$checkpoint"
-$cape --config sweep_ompl --out "$runs/results_sweep_ompl"
+# Sweep records carried in the repository (checkpoints/full_run/results_sweep_*) join a run on the same network.
+records() { [[ -d checkpoints/full_run/$1 ]] && echo --adopt-records "checkpoints/full_run/$1"; return 0; }
+$cape --config sweep_mpd --out "$runs/results_sweep_mpd" --policy-path "$checkpoint" $(records results_sweep_mpd)
+$cape --config sweep_ompl --out "$runs/results_sweep_ompl" $(records results_sweep_ompl)
 $cape --config sweep_dp --out "$runs/results_sweep_dp" --dp-policy-path "$runs/results_full/dp_guidance"
 for sweep in mpd dp ompl; do
   .venv/bin/cape-report "$runs/results_sweep_$sweep" --sweeps

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -217,9 +218,12 @@ def _sweep_jobs(config: dict) -> list[Job]:
         without = sweep.get("without") or []
         if not isinstance(without, list) or not all(isinstance(k, str) for k in without):
             raise ValueError(f"sweeps.{name}.without: expected a list of setting names, got {without!r}")
-        for task in sweep["tasks"]:
-            for method in methods:
-                for point in sweep_points(name, sweep.get("grid")):
+        # Point by point, in the grid's order (cheapest first in the bundled sweeps), every task of a point
+        # before the next point: a sweep cut short has whole points finished, which are all a row's best
+        # point is chosen from.
+        for point in sweep_points(name, sweep.get("grid")):
+            for task in sweep["tasks"]:
+                for method in methods:
                     if any(k in point for k in DP_CHUNK) and METHODS[method]["planner"] not in DIFFUSION_POLICY_PLANNERS:
                         raise ValueError(f"sweeps.{name}.grid: horizon and n_action_steps are Diffusion Policy's "
                                          f"trainings, got them for {method!r}")
@@ -518,6 +522,64 @@ def adopt_training(source: Path, out: Path, config: dict) -> bool:
     return True
 
 
+NETWORK_RECORD = "network.json"  # in a run folder: the CAPE network its episode records were made with
+
+
+def network_digest(policy_path: Path | None) -> str | None:
+    """sha256 of a checkpoint's weights (`model.safetensors`); None for a run without a CAPE checkpoint."""
+    if policy_path is None:
+        return None
+    return hashlib.sha256((Path(policy_path) / "model.safetensors").read_bytes()).hexdigest()
+
+
+def record_network(out: Path, policy_path: Path | None) -> None:
+    """Writes `out/network.json`, naming the network this run's records are made with (where it has none yet),
+    so that the records can later join another run folder on the same network (`adopt_records`)."""
+    path = out / NETWORK_RECORD
+    digest = network_digest(policy_path)
+    if path.is_file():
+        made_with = json.loads(path.read_text())["model_sha256"]
+        if made_with != digest:
+            print(f"[eval] {out}'s records were made with network {made_with}; this run evaluates {digest}: the "
+                  f"jobs it has finished are reused as they are", flush=True)
+        return
+    path.write_text(json.dumps({"policy_path": None if policy_path is None else str(policy_path),
+                                "model_sha256": digest}, indent=2) + "\n")
+
+
+def adopt_records(source: Path, out: Path, policy_path: Path | None) -> int:
+    """Copies episode records made elsewhere (`source/episodes/*.jsonl`, with the `source/network.json` their run
+    wrote; e.g. the repository's `checkpoints/full_run/results_sweep_mpd`) into this run, which then reuses
+    them as its own finished episodes, when this run evaluates the same network (or, both, none). A job this run
+    has no fewer records of is kept; one it has fewer of is moved aside (`.replaced.<time>`), not lost. Returns
+    how many jobs' records were copied."""
+    made_with_path = source / NETWORK_RECORD
+    if not made_with_path.is_file():
+        raise SystemExit(f"--adopt-records {source}: expected the {NETWORK_RECORD} of the run that made the records, "
+                         f"got none")
+    made_with = json.loads(made_with_path.read_text()).get("model_sha256")
+    digest = network_digest(policy_path)
+    if made_with != digest:
+        print(f"[eval] not adopting {source}: its records were made with network {made_with}, this run evaluates "
+              f"{digest}", flush=True)
+        return 0
+    episodes = out / "episodes"
+    episodes.mkdir(parents=True, exist_ok=True)
+    copied = 0
+    for carried in sorted((source / "episodes").glob("*.jsonl")):
+        target = episodes / carried.name
+        if target.is_file():
+            if len(target.read_text().splitlines()) >= len(carried.read_text().splitlines()):
+                continue
+            shutil.move(target, target.with_name(f"{target.name}.replaced.{int(time.time())}"))
+        shutil.copyfile(carried, target)
+        copied += 1
+    if not (out / NETWORK_RECORD).is_file():
+        shutil.copyfile(made_with_path, out / NETWORK_RECORD)
+    print(f"[eval] adopted the records of {copied} jobs from {source}", flush=True)
+    return copied
+
+
 def _same_setting(got, expected) -> bool:
     """A saved config value (JSON: lists for tuples) against a run config's (JSON, or a CLI string)."""
     if isinstance(expected, (list, tuple)) and isinstance(got, (list, tuple)):
@@ -813,6 +875,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--adopt-cape-training", type=Path, metavar="DIR",
                         help="a CAPE training's checkpoint folder made elsewhere (pretrained_model/, training_state/) "
                              "with this config's train settings: used as this run's training unless --out has one")
+    parser.add_argument("--adopt-records", type=Path, metavar="DIR",
+                        help="episode records made elsewhere (DIR/episodes/*.jsonl and the DIR/network.json their run "
+                             "wrote): reused as this run's finished episodes when it evaluates the same network")
     args = parser.parse_args(argv)
     config_path = resolve_config("reproduce_full" if args.full else args.config)
     config = json.loads(config_path.read_text())
@@ -837,6 +902,9 @@ def main(argv: list[str] | None = None) -> None:
         print(f"[cape-reproduce] --train-only: checkpoints in {args.out.resolve()}: {policy_path}, "
               f"{', '.join(str(p) for p in dict.fromkeys(dp_paths.values()))}", flush=True)
         return
+    if args.adopt_records is not None:
+        adopt_records(args.adopt_records, args.out, policy_path)
+    record_network(args.out, policy_path)
     stage_started = time.perf_counter()
     calibration, calibrated = calibrate_latency_stage(config, args.out, jobs, policy_path, dp_paths)
     if calibrated:

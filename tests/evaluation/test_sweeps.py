@@ -64,6 +64,16 @@ def test_the_mpd_and_ompl_sweeps_cover_their_grids_on_every_cell():
     assert len({job.name for job in jobs}) == len(jobs) == 27  # one file per point and task
 
 
+def test_a_sweep_runs_point_by_point_cheapest_first_so_a_run_cut_short_has_whole_points():
+    jobs = plan_jobs(_config("sweep_mpd"))
+    refine = [(job.overrides["plan_candidates"], job.overrides["m"], job.task) for job in jobs
+              if job.method == "MPD+Refine"]
+    points = list(dict.fromkeys(p[:2] for p in refine))
+    assert points == [(k, m) for k in (4, 16, 64) for m in (1, 2, 4)]  # K = 64 (the slowest) last
+    # Every task of a point before the next point starts.
+    assert refine == [(*point, task) for point in points for task in TASKS]
+
+
 def test_the_mpd_sweep_runs_the_rows_as_the_table_and_a_sweep_leaves_out_the_settings_it_names():
     config = _config("sweep_mpd")
     settings = {(job.method, job.task): job.settings for job in plan_jobs(config)}

@@ -157,3 +157,12 @@ def test_an_unfinished_cape_training_made_elsewhere_is_adopted_and_resumed_to_it
     assert trained and trained_steps(run / "train") == config["train"]["steps"] == 4
     assert (run / "train.resumed.2.log").exists() and last.resolve().name == "000004"
     assert _max_difference(_weights(resumed), _weights(elsewhere / "pretrained_model")) > 0
+
+
+def test_the_repositorys_full_run_training_is_the_full_configs_and_finished(tmp_path):
+    """checkpoints/full_run/cape, which full_run.sh adopts on a machine without a run folder, is refused if the
+    bundled reproduce_full's training settings ever move away from the ones it was trained with."""
+    carried = Path(__file__).resolve().parents[2] / "checkpoints" / "full_run" / "cape"
+    config = json.loads(resolve_config("reproduce_full").read_text())
+    assert adopt_training(carried, tmp_path, config)
+    assert trained_steps(tmp_path / "train") == config["train"]["steps"]

@@ -1,0 +1,73 @@
+"""Episode records carried from another run folder (the repository's checkpoints/full_run/results_sweep_*) join a
+run only when it evaluates the network they were made with, and nothing the run already has is lost."""
+
+import json
+
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from lerobot_cape.evaluation.reproduce import NETWORK_RECORD, adopt_records, record_network
+
+
+def checkpoint(path, value: float):
+    path.mkdir(parents=True)
+    save_file({"w": torch.full((4,), value)}, str(path / "model.safetensors"))
+    return path
+
+
+def carried_run(tmp_path, policy_path, jobs: dict[str, int]):
+    """A finished run folder elsewhere: its records and the network.json its run wrote."""
+    source = tmp_path / "carried"
+    (source / "episodes").mkdir(parents=True)
+    for name, lines in jobs.items():
+        (source / "episodes" / f"{name}.jsonl").write_text("".join(json.dumps({"seed": i}) + "\n" for i in range(lines)))
+    record_network(source, policy_path)
+    return source
+
+
+def test_records_of_the_same_network_join_and_a_longer_job_in_the_run_is_kept(tmp_path):
+    network = checkpoint(tmp_path / "ckpt", 1.0)
+    source = carried_run(tmp_path, network, {"sweep_mpd-a": 20, "sweep_mpd-b": 20, "sweep_mpd-c": 5})
+    out = tmp_path / "run"
+    (out / "episodes").mkdir(parents=True)
+    (out / "episodes" / "sweep_mpd-b.jsonl").write_text('{"seed": 0}\n')  # cut short here: replaced, kept aside
+    (out / "episodes" / "sweep_mpd-c.jsonl").write_text('{"seed": 0}\n' * 7)  # further here: kept
+
+    assert adopt_records(source, out, network) == 2
+    assert len((out / "episodes" / "sweep_mpd-a.jsonl").read_text().splitlines()) == 20
+    assert len((out / "episodes" / "sweep_mpd-b.jsonl").read_text().splitlines()) == 20
+    assert len((out / "episodes" / "sweep_mpd-c.jsonl").read_text().splitlines()) == 7
+    aside = list((out / "episodes").glob("sweep_mpd-b.jsonl.replaced.*"))
+    assert len(aside) == 1 and aside[0].read_text() == '{"seed": 0}\n'
+    assert json.loads((out / NETWORK_RECORD).read_text()) == json.loads((source / NETWORK_RECORD).read_text())
+
+
+def test_records_of_another_network_do_not_join(tmp_path, capsys):
+    source = carried_run(tmp_path, checkpoint(tmp_path / "theirs", 1.0), {"sweep_mpd-a": 20})
+    out = tmp_path / "run"
+    assert adopt_records(source, out, checkpoint(tmp_path / "ours", 2.0)) == 0
+    assert not list((out / "episodes").glob("*.jsonl"))
+    assert "not adopting" in capsys.readouterr().out
+
+
+def test_records_made_without_a_checkpoint_join_a_run_without_one_only(tmp_path):
+    source = carried_run(tmp_path, None, {"sweep_ompl-a": 20})  # e.g. the OMPL sweep
+    assert adopt_records(source, tmp_path / "ompl", None) == 1
+    assert adopt_records(source, tmp_path / "cape", checkpoint(tmp_path / "ckpt", 1.0)) == 0
+
+
+def test_a_folder_without_its_network_record_is_refused_naming_the_file(tmp_path):
+    (tmp_path / "carried" / "episodes").mkdir(parents=True)
+    with pytest.raises(SystemExit, match=NETWORK_RECORD):
+        adopt_records(tmp_path / "carried", tmp_path / "run", None)
+
+
+def test_a_run_keeps_the_network_it_recorded_first(tmp_path, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    first = checkpoint(tmp_path / "first", 1.0)
+    record_network(out, first)
+    record_network(out, checkpoint(tmp_path / "second", 2.0))
+    assert json.loads((out / NETWORK_RECORD).read_text())["policy_path"] == str(first)
+    assert "reused as they are" in capsys.readouterr().out
