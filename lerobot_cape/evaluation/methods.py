@@ -63,13 +63,16 @@ MOVING_OBSTACLE_INFERENCE: dict = {"obstacle_motion": "point_identity", "motion_
 # validation they changed no outcome there, at a cost in time. So does the obstacles' motion: a camera's
 # cloud has no rows that stay the same point (the voxel window's), so point identity would read noise.
 FULL_REGIME_ONLY: tuple[str, ...] = ("arm_links", "arm_margin", *MOVING_OBSTACLE_INFERENCE)
-# CAPE's own schedule in the full regime: a refinement every waypoint (m 1) with four denoising steps (delta 4)
-# instead of the paper's m 2, delta 2. Each refinement moves the plan further and one period sooner, which
-# moving obstacles need (validation: crossing and late 0.81 -> 0.94 mean SR with time-indexed guidance); Env1
-# and Env4 did not notice beyond chance. Under the wrist camera it bought nothing (Env3 wrist 45 -> 43 of 50)
-# and most of its refinements escalated (median 202 ms against 12 ms, `cape-benchmark-policy`), so the
-# limited regime keeps the paper's (docs/beyond_the_paper.md, "Moving obstacles").
-CAPE_SCHEDULE: dict = {"m": 1, "delta": 4}
+# CAPE's own schedule in the full regime, following the cloud: the paper's m 2, delta 2 while it is still, a
+# refinement every waypoint (m 1) with four denoising steps (delta 4) while points move, which moving obstacles
+# need (validation: crossing and late 0.81 -> 0.94 mean SR with time-indexed guidance, m 1, delta 4 against
+# 2, 2 throughout). Against m 1, delta 4 throughout (`validate_moving_schedule`, the full run's training, 80
+# validation episodes) it ended 78 of 80 episodes the same (late swapped one success for one collision) in 34 %
+# less planning time per episode and a shorter median time to goal on the static scenes (Env4 2.85 against
+# 3.60 s). Under the wrist camera m 1, delta 4 bought nothing (Env3 wrist 45 -> 43 of 50) and most of its
+# refinements escalated (median 202 ms against 12 ms, `cape-benchmark-policy`), so the limited regime keeps the
+# paper's throughout (docs/beyond_the_paper.md, "Moving obstacles").
+CAPE_SCHEDULE: dict = {"m": 2, "delta": 2, "moving_m": 1, "moving_delta": 4}
 FULL_REGIME_ONLY = (*FULL_REGIME_ONLY, *CAPE_SCHEDULE)
 
 # LeRobot's own Diffusion Policy (`lerobot-train --policy.type=diffusion`, its own checkpoint), run as policy

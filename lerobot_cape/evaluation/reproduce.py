@@ -447,7 +447,8 @@ def checkpoint_inference(config: dict) -> dict:
     read them (`runner.load_policy` starts every row from the paper's defaults). Not the obstacles' motion:
     whether a cloud's rows stay the same points is a property of the user's pipeline, so a checkpoint loads
     with the paper's static cost until its user says so."""
-    row = {k: v for k, v in METHODS["CAPE"].items() if k not in MOVING_OBSTACLE_INFERENCE}
+    moving = {*MOVING_OBSTACLE_INFERENCE, "moving_m", "moving_delta"}  # the schedule's switch needs the motion
+    row = {k: v for k, v in METHODS["CAPE"].items() if k not in moving}
     return {**config.get("inference", {}), **row}
 
 
@@ -497,8 +498,7 @@ def adopt_training(source: Path, out: Path, config: dict) -> bool:
     saved, step = json.loads(saved_path.read_text()), int(json.loads(step_path.read_text())["step"])
     t = config["train"]
     expected = {"policy.type": "cape", "steps": t["steps"], "seed": t["seed"], "batch_size": t["batch_size"],
-                **t.get("policy", {}),
-                **{f"policy.{key}": value for key, value in checkpoint_inference(config).items()}}
+                **t.get("policy", {})}
     for key, value in expected.items():
         section, _, name = key.rpartition(".")
         got = (saved.get(section, {}) if section else saved).get(name)
@@ -519,6 +519,19 @@ def adopt_training(source: Path, out: Path, config: dict) -> bool:
     shutil.copytree(source, step_dir)
     last.symlink_to(step_dir.name)
     print(f"[train] adopted {source} (step {step} of {t['steps']}) as {step_dir}", flush=True)
+    # The inference settings a checkpoint carries for its users (`checkpoint_inference`) do not change the network:
+    # the copy takes this config's (a row chosen since the training was made), saying which.
+    inference = checkpoint_inference(config)
+    changed = {k: v for k, v in inference.items() if not _same_setting(saved["policy"].get(k), v)}
+    if changed:
+        model = step_dir / "pretrained_model"
+        policy_config = json.loads((model / "config.json").read_text())
+        (model / "config.json").write_text(json.dumps({**policy_config, **changed}, indent=4))
+        saved["policy"].update(changed)
+        (model / "train_config.json").write_text(json.dumps(saved, indent=4))
+        print(f"[train] the adopted checkpoint carries this config's inference settings: "
+              + ", ".join(f"{k} {saved_value!r} -> {v!r}" for k, v, saved_value in
+                          ((k, v, policy_config.get(k)) for k, v in changed.items())), flush=True)
     return True
 
 

@@ -13,6 +13,7 @@ from safetensors.torch import load_file
 
 from lerobot_cape.evaluation.reproduce import (
     adopt_training,
+    checkpoint_inference,
     make_data,
     resolve_config,
     train,
@@ -166,3 +167,10 @@ def test_the_repositorys_full_run_training_is_the_full_configs_and_finished(tmp_
     config = json.loads(resolve_config("reproduce_full").read_text())
     assert adopt_training(carried, tmp_path, config)
     assert trained_steps(tmp_path / "train") == config["train"]["steps"]
+    # It carries the CAPE row's inference settings as they are now, for a user who loads it.
+    adopted = tmp_path / "train" / "checkpoints" / "last" / "pretrained_model"
+    for saved in (json.loads((adopted / "config.json").read_text()),
+                  json.loads((adopted / "train_config.json").read_text())["policy"]):
+        assert {k: saved[k] for k in checkpoint_inference(config)} == {
+            k: list(v) if isinstance(v, tuple) else v for k, v in checkpoint_inference(config).items()}
+    assert _weights(adopted).keys() and _max_difference(_weights(adopted), _weights(carried / "pretrained_model")) == 0
