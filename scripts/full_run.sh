@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The full comparison in dependency order, each step resuming where an interrupted run stopped
-# (docs/sweeps.md, "In order, with the full run"): the full run's trainings, then the baseline rows'
-# validation sweeps on those networks (DP's last: it trains two more networks, hours here), then their tables.
+# (docs/sweeps.md, "In order, with the full run"): the full run's CAPE training, the MPD and OMPL rows'
+# validation sweeps (the MPD rows on that network), then Diffusion Policy's training and its sweep (which trains
+# two more networks: hours here), then their tables.
 # Choosing each row's best point in evaluation/methods.py and the one full run come after, by hand (the choice
 # is reviewed, not automatic).
 # Usage: bash scripts/full_run.sh [RUNS_DIR]   (default: runs/)
@@ -19,12 +20,13 @@ cape=.venv/bin/cape-reproduce
 # machine its 2-3 hours; a run folder with a training of its own keeps that one.
 adopt=()
 [[ -d checkpoints/full_run/cape ]] && adopt=(--adopt-cape-training checkpoints/full_run/cape)
-$cape --full --out "$runs/results_full" --train-only "${adopt[@]}"
+$cape --full --out "$runs/results_full" --train-only cape "${adopt[@]}"
 checkpoint="$runs/results_full/train/checkpoints/last/pretrained_model"
 # Sweep records carried in the repository (checkpoints/full_run/results_sweep_*) join a run on the same network.
 records() { [[ -d checkpoints/full_run/$1 ]] && echo --adopt-records "checkpoints/full_run/$1"; return 0; }
 $cape --config sweep_mpd --out "$runs/results_sweep_mpd" --policy-path "$checkpoint" $(records results_sweep_mpd)
 $cape --config sweep_ompl --out "$runs/results_sweep_ompl" $(records results_sweep_ompl)
+$cape --full --out "$runs/results_full" --train-only   # Diffusion Policy's (64, 32), the table's chunk
 $cape --config sweep_dp --out "$runs/results_sweep_dp" --dp-policy-path "$runs/results_full/dp_guidance"
 for sweep in mpd dp ompl; do
   .venv/bin/cape-report "$runs/results_sweep_$sweep" --sweeps

@@ -529,9 +529,8 @@ def adopt_training(source: Path, out: Path, config: dict) -> bool:
         (model / "config.json").write_text(json.dumps({**policy_config, **changed}, indent=4))
         saved["policy"].update(changed)
         (model / "train_config.json").write_text(json.dumps(saved, indent=4))
-        print(f"[train] the adopted checkpoint carries this config's inference settings: "
-              + ", ".join(f"{k} {saved_value!r} -> {v!r}" for k, v, saved_value in
-                          ((k, v, policy_config.get(k)) for k, v in changed.items())), flush=True)
+        moves = ", ".join(f"{k} {policy_config.get(k)!r} -> {v!r}" for k, v in changed.items())
+        print(f"[train] the adopted checkpoint carries this config's inference settings: {moves}", flush=True)
     return True
 
 
@@ -882,9 +881,10 @@ def main(argv: list[str] | None = None) -> None:
                         help="with --policy-path: the DP rows' checkpoint (type diffusion or cape_dp_guidance); "
                              "without it they are left out; a sweep's other (horizon, n_action_steps) are trained")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
-    parser.add_argument("--train-only", action="store_true",
+    parser.add_argument("--train-only", nargs="?", const="all", choices=("all", "cape"),
                         help="make the data and train the checkpoints the config's jobs need, then stop (e.g. the "
-                             "full run's, before the baseline sweeps that choose its rows)")
+                             "full run's, before the baseline sweeps that choose its rows); `--train-only cape`: "
+                             "CAPE's alone (what the MPD sweep needs), not Diffusion Policy's")
     parser.add_argument("--adopt-cape-training", type=Path, metavar="DIR",
                         help="a CAPE training's checkpoint folder made elsewhere (pretrained_model/, training_state/) "
                              "with this config's train settings: used as this run's training unless --out has one")
@@ -909,6 +909,8 @@ def main(argv: list[str] | None = None) -> None:
     started = time.perf_counter()
     jobs = plan_jobs(config, args.out)  # a bad config fails here, before any training
     figure = config.get("trajectory_figure")
+    if args.train_only == "cape":
+        jobs = [j for j in jobs if j.overrides.get("planner") not in DIFFUSION_POLICY_PLANNERS]
     policy_path, dp_paths, jobs = prepare_checkpoints(config, args.out, jobs, clock, args.policy_path,
                                                       args.dp_policy_path, figure=bool(figure))
     if args.train_only:

@@ -174,3 +174,22 @@ def test_the_repositorys_full_run_training_is_the_full_configs_and_finished(tmp_
         assert {k: saved[k] for k in checkpoint_inference(config)} == {
             k: list(v) if isinstance(v, tuple) else v for k, v in checkpoint_inference(config).items()}
     assert _weights(adopted).keys() and _max_difference(_weights(adopted), _weights(carried / "pretrained_model")) == 0
+
+
+def test_train_only_cape_trains_no_diffusion_policy(smoke, tmp_path, capsys):
+    """`full_run.sh`'s first step: CAPE's training (here adopted, as from checkpoints/full_run/cape), which the MPD
+    and OMPL sweeps need, without the hours of Diffusion Policy's, which only the DP sweep needs."""
+    from lerobot_cape.evaluation import reproduce
+
+    config, out, dataset_root = smoke
+    train(config, out, dataset_root)
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(config))
+    run = tmp_path / "run"
+    capsys.readouterr()
+    reproduce.main(["--config", str(path), "--out", str(run), "--train-only", "cape",
+                    "--adopt-cape-training", str((out / "train" / "checkpoints" / "last").resolve())])
+    printed = capsys.readouterr().out
+    assert "[train] reusing" in printed and "[train_dp]" not in printed
+    assert trained_steps(run / "train") == config["train"]["steps"] and not (run / "train_dp").exists()
+    assert not (run / "episodes").exists()
