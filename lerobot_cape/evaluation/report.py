@@ -207,8 +207,9 @@ def swept_settings(records: list[dict], grid: dict | None = None) -> list[str]:
     without the grid, those whose value differs between its records."""
     if grid:
         keys = []
-        for axis, values in grid.items():
-            keys += list(values[0]) if values and isinstance(values[0], dict) else [axis]
+        for stage in grid if isinstance(grid, list) else [grid]:  # a list of grids: a staged sweep's
+            for axis, values in stage.items():
+                keys += list(values[0]) if values and isinstance(values[0], dict) else [axis]
         return list(dict.fromkeys(keys))
     values: dict[str, set] = defaultdict(set)
     for r in records:
@@ -295,9 +296,16 @@ def sweep_summaries(records: list[dict], sweeps: dict | None = None, model=None)
                                           if r["study"].startswith(SWEEP_PREFIX))]))
     summaries = {}
     for name in names:
+        grid = sweeps.get(name, {}).get("grid")
         rs = [r for r in records if r["study"] == SWEEP_PREFIX + name]
+        if grid:
+            # Records of a point the grid no longer has (an earlier, larger grid's) are not this sweep's.
+            from lerobot_cape.evaluation.reproduce import sweep_points
+
+            points = sweep_points(name, grid)
+            rs = [r for r in rs if any(all(r["overrides"].get(k) == v for k, v in p.items()) for p in points)]
         if rs:
-            summaries[name] = sweep_summary(rs, sweeps.get(name, {}).get("grid"), model)
+            summaries[name] = sweep_summary(rs, grid, model)
     return summaries
 
 

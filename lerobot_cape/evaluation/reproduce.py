@@ -168,11 +168,26 @@ SWEEP_PREFIX = "sweep_"  # a sweep's jobs have study "sweep_<name>"
 DP_CHUNK = ("horizon", "n_action_steps")  # set together: each pair is a Diffusion Policy training of its own
 
 
-def sweep_points(name: str, grid: dict) -> list[dict]:
+def sweep_points(name: str, grid: dict | list[dict]) -> list[dict]:
     """Every point of a sweep's grid, in the grid's order: the product of its axes. An axis is a list of
     values of the setting it names, or a list of objects, each a point's values of several settings that
-    go together (Diffusion Policy's horizon and n_action_steps)."""
-    where = f"sweeps.{name}.grid"
+    go together (Diffusion Policy's horizon and n_action_steps).
+
+    A grid may also be a list of grids, its stages (a coordinate search: one setting swept at the others'
+    cheapest values, then the next at the first's best): their points in order, each point once."""
+    if isinstance(grid, list):
+        if not grid:
+            raise ValueError(f"sweeps.{name}.grid: expected a grid or a non-empty list of grids, got []")
+        points = []
+        for stage, stage_grid in enumerate(grid):
+            for point in _grid_points(f"sweeps.{name}.grid[{stage}]", stage_grid):
+                if point not in points:
+                    points.append(point)
+        return points
+    return _grid_points(f"sweeps.{name}.grid", grid)
+
+
+def _grid_points(where: str, grid: dict) -> list[dict]:
     if not isinstance(grid, dict) or not grid:
         raise ValueError(f"{where}: expected an object of axes {{setting: [values]}}, got {grid!r}")
     points = [{}]

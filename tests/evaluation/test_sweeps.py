@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from lerobot_cape.evaluation import reproduce
-from lerobot_cape.evaluation.report import main as report_main, sweep_summary
+from lerobot_cape.evaluation.report import main as report_main, sweep_summaries, sweep_summary
 from lerobot_cape.evaluation.reproduce import (
     check_dp_chunk,
     plan_jobs,
@@ -56,7 +56,8 @@ def test_the_mpd_and_ompl_sweeps_cover_their_grids_on_every_cell():
     assert all(set(p) == {(4,), (16,), (64,)} for p in _points(jobs, "MPD", "plan_candidates").values())
     refine = _points(jobs, "MPD+Refine", "plan_candidates", "m")
     assert sorted(refine) == sorted(TASKS)
-    assert all(set(p) == {(k, m) for k in (4, 16, 64) for m in (1, 2, 4)} for p in refine.values())
+    staged = {(4, 1), (4, 2), (4, 4), (16, 2), (64, 2)}  # m at K 4, then K at m 2
+    assert all(set(p) == staged for p in refine.values())
     jobs = plan_jobs(_config("sweep_ompl"))
     ompl = _points(jobs, "OMPL (observed cloud)", "plan_time_limit_s", "m")
     assert sorted(ompl) == sorted(TASKS)
@@ -69,7 +70,7 @@ def test_a_sweep_runs_point_by_point_cheapest_first_so_a_run_cut_short_has_whole
     refine = [(job.overrides["plan_candidates"], job.overrides["m"], job.task) for job in jobs
               if job.method == "MPD+Refine"]
     points = list(dict.fromkeys(p[:2] for p in refine))
-    assert points == [(k, m) for k in (4, 16, 64) for m in (1, 2, 4)]  # K = 64 (the slowest) last
+    assert points == [(4, 1), (4, 2), (4, 4), (16, 2), (64, 2)]  # K = 64 (the slowest) last
     # Every task of a point before the next point starts.
     assert refine == [(*point, task) for point in points for task in TASKS]
 
@@ -107,6 +108,24 @@ def test_a_chunk_lerobot_refuses_fails_before_training():
         {"h": 1, "n": 2, "b": 5}, {"h": 1, "n": 2, "b": 6}, {"h": 3, "n": 4, "b": 5}, {"h": 3, "n": 4, "b": 6}]
 
 
+def test_a_staged_grid_runs_each_stage_in_order_and_a_shared_point_once():
+    stages = [{"plan_candidates": [4], "m": [1, 2, 4]}, {"plan_candidates": [4, 16, 64], "m": [2]}]
+    assert sweep_points("mpd_refine", stages) == [
+        {"plan_candidates": 4, "m": 1}, {"plan_candidates": 4, "m": 2}, {"plan_candidates": 4, "m": 4},
+        {"plan_candidates": 16, "m": 2}, {"plan_candidates": 64, "m": 2}]
+    with pytest.raises(ValueError, match=r"sweeps.mpd_refine.grid\[1\]: expected an object of axes"):
+        sweep_points("mpd_refine", [stages[0], [16, 64]])
+    with pytest.raises(ValueError, match="expected a grid or a non-empty list of grids, got"):
+        sweep_points("mpd_refine", [])
+
+
+def test_the_bundled_mpd_refine_sweep_is_a_coordinate_search_from_k4():
+    grid = _config("sweep_mpd")["sweeps"]["mpd_refine"]["grid"]
+    points = sweep_points("mpd_refine", grid)
+    assert points[:3] == [{"plan_candidates": 4, "m": m} for m in (1, 2, 4)]
+    assert {p["plan_candidates"] for p in points} == {4, 16, 64} and {p["m"] for p in points} == {1, 2, 4}
+
+
 def _record(k: int, outcome: str, seconds: float) -> dict:
     return {"study": "sweep_mpd", "method": "MPD", "task": "concept_full", "seed": 0, "outcome": outcome,
             "overrides": {"planner": "mpd", "plan_candidates": k}, "first_plan_s": [seconds], "refinement_s": [],
@@ -120,6 +139,18 @@ def test_the_best_point_has_the_highest_sr_and_a_tie_goes_to_the_faster_call():
     assert best["settings"] == {"plan_candidates": 16} and "tied with 1 other" in best["why"]
     records[0]["outcome"] = "success"
     assert sweep_summary(records)["best"]["MPD"]["settings"] == {"plan_candidates": 4}
+
+
+def test_records_of_a_point_outside_a_staged_grid_are_left_out_of_its_summary():
+    records = [_record(4, "success", 0.1), _record(16, "success", 0.5), _record(64, "collision", 0.9)]
+    for r, m in zip(records, (2, 1, 2), strict=True):
+        r["study"], r["method"], r["overrides"]["m"] = "sweep_mpd_refine", "MPD+Refine", m
+    grid = [{"plan_candidates": [4], "m": [2]}, {"plan_candidates": [64], "m": [2]}]
+    summary = sweep_summaries(records, {"mpd_refine": {"grid": grid}})["mpd_refine"]
+    assert summary["settings"] == ["plan_candidates", "m"]
+    assert [p["settings"] for p in summary["points"]] == [{"plan_candidates": 4, "m": 2},
+                                                           {"plan_candidates": 64, "m": 2}]
+    assert summary["best"]["MPD+Refine"]["settings"] == {"plan_candidates": 4, "m": 2}
 
 
 def test_a_points_planning_call_is_priced_at_a_latency_calibration_from_its_counted_work():
@@ -151,7 +182,7 @@ def _tiny(tmp: Path) -> Path:
     sweeps["dp_guidance"]["grid"] = {"chunk": sweeps["dp"]["grid"]["chunk"][:1],
                                      "guidance_scale": sweeps["dp_guidance"]["grid"]["guidance_scale"][:2]}
     sweeps["mpd"]["grid"]["plan_candidates"] = sweeps["mpd"]["grid"]["plan_candidates"][:2]
-    sweeps["mpd_refine"]["grid"] = {"plan_candidates": [4], "m": sweeps["mpd_refine"]["grid"]["m"][:2]}
+    sweeps["mpd_refine"]["grid"] = {"plan_candidates": [4], "m": [1, 2]}
     sweeps["ompl"]["grid"] = {"plan_time_limit_s": ompl["sweeps"]["ompl"]["grid"]["plan_time_limit_s"][:2],
                               "m": [None]}
     for sweep in sweeps.values():
