@@ -10,10 +10,10 @@ MPD+Refine ratio of mean refinement times. Wall time is measured around `select_
 (re)plan, as read from `policy.first_plan_wall_times` / `policy.refinement_wall_times`.
 
 With `--checkpoint <pretrained_model dir>` it also runs the three rows on real benchmark episodes of
-`--task` (default hard_full; `--task-episodes` of them, validation layouts, the env's own clouds and the
-trained network), where the check fires as often as it does in the main job, and reports the same
-figures from their records. (A synthetic observation means nothing to a trained network: it bypasses the
-checkpoint's normalisation.)
+`--task` (default hard_full; `--task-episodes` of them, validation layouts, the env's own clouds, the
+trained network and the main job's shared `inference`), where the check fires as often as it does in the
+main job, and reports the same figures from their records. (A synthetic observation means nothing to a
+trained network: it bypasses the checkpoint's normalisation.)
 
 The escalation path: the check alone, and each rung of the ladder (K candidates in one batched call,
 beside K separate calls for comparison), timed directly on the same observation, since how often the
@@ -157,9 +157,11 @@ def measure_escalation(policy: CapePolicy, observation: dict, repeats: int) -> l
     return figures
 
 
-def measure_task(checkpoint: str, method: str, task: str, episodes: int) -> tuple[list[float], list[float]]:
+def measure_task(checkpoint: str, method: str, task: str, episodes: int,
+                 inference: dict) -> tuple[list[float], list[float]]:
     """(first plans, refinements) wall times of Table I's row `method` over real episodes of `task` on
-    validation layouts, run as the main job runs them (`evaluation.runner.run_job`)."""
+    validation layouts, run as the main job runs them (`evaluation.runner.run_job`, with the main job's shared
+    `inference`: without it the row would plan with another guidance and escalate more or less often)."""
     import tempfile
     from pathlib import Path
 
@@ -167,7 +169,8 @@ def measure_task(checkpoint: str, method: str, task: str, episodes: int) -> tupl
     from lerobot_cape.evaluation.reproduce import spread_episodes
     from lerobot_cape.evaluation.runner import run_job
 
-    job = Job(method, task, spread_episodes(episodes), method_settings(method, task), "benchmark")
+    job = Job(method, task, spread_episodes(episodes), method_settings(method, task), "benchmark",
+              inference=dict(inference))
     with tempfile.TemporaryDirectory() as out:
         records = run_job(checkpoint, job, Path(out), {"layout_split": "validation"}, show_progress=False)
     first = [t for r in records for t in r.first_plan_s or []]
@@ -410,10 +413,12 @@ def _benchmark(args, observation: dict, checkpoint_label: str) -> None:
     for method in ("CAPE (paper)", "CAPE"):
         print(f"mean refinement {method} / MPD+Refine: {means[method] / means['MPD+Refine']:5.3f} (target <= 0.25)")
     if args.checkpoint:
-        print(f"checkpoint {checkpoint_label}, real episodes of {args.task}:")
+        inference = main_job_config().get("inference", {})
+        print(f"checkpoint {checkpoint_label}, real episodes of {args.task}, the main job's inference "
+              f"{json.dumps(inference)}:")
         task_means = {}
         for method in ("CAPE (paper)", "CAPE", "MPD+Refine"):
-            first, refinements = measure_task(args.checkpoint, method, args.task, args.task_episodes)
+            first, refinements = measure_task(args.checkpoint, method, args.task, args.task_episodes, inference)
             median_ms, task_means[method] = statistics.median(refinements) * 1000, statistics.mean(refinements) * 1000
             print(f"{method:13s} on {args.task} ({args.task_episodes} validation episodes): refinement median "
                   f"{median_ms:8.2f} ms ({1000 / median_ms:7.1f} Hz), mean {task_means[method]:8.2f} ms, of "

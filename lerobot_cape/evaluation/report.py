@@ -274,8 +274,9 @@ def sweep_summary(records: list[dict], grid: dict | None = None, model=None) -> 
     best = {}
     for method in dict.fromkeys(p["method"] for p in points):
         own = [p for p in points if p["method"] == method]
-        # A point that misses a task (a run cut short) would be judged on easier cells: only complete ones compete.
-        own = [p for p in own if len(p["cells"]) == len(tasks)] or own
+        # A point that misses a task or part of one (a run cut short) would be judged on other episodes than the
+        # rest: only complete ones compete, each task with as many episodes as any point has of it.
+        own = [p for p in own if _complete(p, points, tasks)] or own
         ranked = sorted(own, key=lambda p: (-round(p["mean_SR"], 9), p["plan_ms_per_call"] or 0.0,
                                             p["plan_s_per_episode"]))
         chosen = ranked[0]
@@ -286,6 +287,13 @@ def sweep_summary(records: list[dict], grid: dict | None = None, model=None) -> 
         best[method] = {"settings": chosen["settings"], "mean_SR": chosen["mean_SR"],
                         "plan_ms_per_call": chosen["plan_ms_per_call"], "why": why}
     return {"settings": keys, "tasks": tasks, "points": points, "best": best}
+
+
+def _complete(point: dict, points: list[dict], tasks: list[str]) -> bool:
+    def episodes(p: dict, task: str) -> int:
+        return p["cells"][task]["episodes"] if task in p["cells"] else 0
+
+    return all(episodes(point, t) == max(episodes(p, t) for p in points) > 0 for t in tasks)
 
 
 def sweep_summaries(records: list[dict], sweeps: dict | None = None, model=None) -> dict:

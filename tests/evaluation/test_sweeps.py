@@ -61,8 +61,9 @@ def test_the_mpd_and_ompl_sweeps_cover_their_grids_on_every_cell():
     jobs = plan_jobs(_config("sweep_ompl"))
     ompl = _points(jobs, "OMPL (observed cloud)", "plan_time_limit_s", "m")
     assert sorted(ompl) == sorted(TASKS)
-    assert all(set(p) == {(b, m) for b in (0.25, 1.0, 4.0) for m in (None, 2, 8)} for p in ompl.values())
-    assert len({job.name for job in jobs}) == len(jobs) == 27  # one file per point and task
+    staged = {(0.25, None), (0.25, 2), (0.25, 8), (1.0, 8), (4.0, 8)}  # the rule at 0.25 s, then the budget at m 8
+    assert all(set(p) == staged for p in ompl.values())
+    assert len({job.name for job in jobs}) == len(jobs) == 15  # one file per point and task
 
 
 def test_a_sweep_runs_point_by_point_cheapest_first_so_a_run_cut_short_has_whole_points():
@@ -141,6 +142,14 @@ def test_the_best_point_has_the_highest_sr_and_a_tie_goes_to_the_faster_call():
     assert sweep_summary(records)["best"]["MPD"]["settings"] == {"plan_candidates": 4}
 
 
+def test_a_point_cut_short_inside_a_task_does_not_compete():
+    records = [_record(4, "success", 0.1), _record(4, "collision", 0.1), _record(16, "success", 0.5)]
+    records[1]["seed"] = 1  # K 4 ran two episodes (SR 0.5), K 16 only the first (SR 1.0)
+    summary = sweep_summary(records, {"plan_candidates": [4, 16]})
+    assert [p["cells"]["concept_full"]["episodes"] for p in summary["points"]] == [2, 1]
+    assert summary["best"]["MPD"]["settings"] == {"plan_candidates": 4}
+
+
 def test_records_of_a_point_outside_a_staged_grid_are_left_out_of_its_summary():
     records = [_record(4, "success", 0.1), _record(16, "success", 0.5), _record(64, "collision", 0.9)]
     for r, m in zip(records, (2, 1, 2), strict=True):
@@ -183,8 +192,7 @@ def _tiny(tmp: Path) -> Path:
                                      "guidance_scale": sweeps["dp_guidance"]["grid"]["guidance_scale"][:2]}
     sweeps["mpd"]["grid"]["plan_candidates"] = sweeps["mpd"]["grid"]["plan_candidates"][:2]
     sweeps["mpd_refine"]["grid"] = {"plan_candidates": [4], "m": [1, 2]}
-    sweeps["ompl"]["grid"] = {"plan_time_limit_s": ompl["sweeps"]["ompl"]["grid"]["plan_time_limit_s"][:2],
-                              "m": [None]}
+    sweeps["ompl"]["grid"] = {"plan_time_limit_s": [0.25, 1.0], "m": [None]}
     for sweep in sweeps.values():
         sweep.update(tasks=["concept_full"], episodes=2)
     config = {**dp, "data": {"num_trajectories": 8, "seed": 0}, "train_dp": smoke["train_dp"],
