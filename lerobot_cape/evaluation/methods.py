@@ -85,7 +85,9 @@ DIFFUSION_POLICY_PLANNERS: dict[str, bool] = {"lerobot_dp_guidance": True, "lero
 METHODS: dict[str, dict] = {
     "DP": {"planner": "lerobot_dp"},
     "DP+Guidance": {"planner": "lerobot_dp_guidance", **MOVING_OBSTACLE_INFERENCE},
-    "MPD": {"planner": "mpd", **EXTENDED_INFERENCE, **MOVING_OBSTACLE_INFERENCE},
+    # MPD plans once, so its K is the whole of its search: best of 64 (validation, 60 episodes per K, mean SR
+    # 0.383 against 0.367 for K 4 and 0.317 for 16; docs/sweeps.md), its 2.3 s call charged in real time.
+    "MPD": {"planner": "mpd", **EXTENDED_INFERENCE, **MOVING_OBSTACLE_INFERENCE, "plan_candidates": 64},
     "MPD+Refine": {"planner": "mpd_refine", **EXTENDED_INFERENCE, **MOVING_OBSTACLE_INFERENCE},
     "CAPE (paper)": {"planner": "cape", **PAPER_INFERENCE},
     "CAPE": {"planner": "cape", **EXTENDED_INFERENCE, **MOVING_OBSTACLE_INFERENCE, **CAPE_SCHEDULE},
@@ -134,7 +136,7 @@ def method_settings(method: str, task: str) -> dict:
     obstacles' motion there."""
     settings = dict(ROWS[method])
     if task.endswith("_wrist"):
-        if all(settings.get(k) == v for k, v in EXTENDED_INFERENCE.items()):
+        if settings.get("collision_geometry") == EXTENDED_INFERENCE["collision_geometry"]:
             settings.update(LIMITED_REGIME_INFERENCE)
         for key in FULL_REGIME_ONLY:
             settings.pop(key, None)

@@ -9,7 +9,6 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.factory import make_env_config
 
 from lerobot_cape.evaluation.methods import (
-    EXTENDED_INFERENCE,
     METHODS,
     MOVING_OBSTACLE_INFERENCE,
     PAPER_INFERENCE,
@@ -79,8 +78,10 @@ def test_wrist_rows_plan_without_the_arm_links_and_full_rows_with_them(main_job_
         # A camera's cloud has no rows that stay the same point: the wrist rows read no motion from it.
         full = extended and not job.task.endswith("_wrist")
         assert effective["obstacle_motion"] == (MOVING_OBSTACLE_INFERENCE["obstacle_motion"] if full else "none")
-        if extended:
-            assert effective["plan_candidates"] == EXTENDED_INFERENCE["plan_candidates"]
+        if extended:  # the extended rows keep their own K on every cell, the wrist ones included
+            assert effective["plan_candidates"] == (64 if job.method == "MPD" else 4), (job.method, job.task)
+        if extended and job.task.endswith("_wrist"):
+            assert effective["collision_geometry"] == "hand_wrist_sphere", (job.method, job.task)
 
 
 def test_every_inference_field_is_a_row_setting_or_the_checkpoints():
