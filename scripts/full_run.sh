@@ -26,6 +26,19 @@ checkpoint="$runs/results_full/train/checkpoints/last/pretrained_model"
 records() { [[ -d checkpoints/full_run/$1 ]] && echo --adopt-records "checkpoints/full_run/$1"; return 0; }
 $cape --config sweep_mpd --out "$runs/results_sweep_mpd" --policy-path "$checkpoint" $(records results_sweep_mpd)
 $cape --config sweep_ompl --out "$runs/results_sweep_ompl" $(records results_sweep_ompl)
+# Diffusion Policy trainings carried unfinished (checkpoints/full_run/sweep_dp_trainings/<train dir>: the newest
+# checkpoint with its optimizer state) resume where they stopped, unless the run folder has a later one.
+step() { python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["step"])' "$1/checkpoints/last/training_state/training_step.json" 2>/dev/null || echo -1; }
+for carried in checkpoints/full_run/sweep_dp_trainings/train_dp*/; do
+  [[ -d "$carried" ]] || continue
+  name=$(basename "$carried"); folder="$runs/results_sweep_dp"
+  [[ "$name" == train_dp ]] && folder="$runs/results_full"   # the table's own chunk trains with the full run
+  if (( $(step "$carried") > $(step "$folder/$name") )); then
+    echo "[full_run] resuming $name from the repository's copy (step $(step "$carried"))"
+    rm -rf "${folder:?}/$name" && mkdir -p "$folder/$name" && cp -a "$carried/checkpoints" "$folder/$name/"
+    cp "$carried/$name.json" "$folder/" 2>/dev/null || true
+  fi
+done
 $cape --full --out "$runs/results_full" --train-only   # Diffusion Policy's (64, 32), the table's chunk
 $cape --config sweep_dp --out "$runs/results_sweep_dp" --dp-policy-path "$runs/results_full/dp_guidance"
 for sweep in mpd dp ompl; do
