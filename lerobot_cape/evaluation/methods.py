@@ -88,7 +88,9 @@ METHODS: dict[str, dict] = {
     # MPD plans once, so its K is the whole of its search: best of 64 (validation, 60 episodes per K, mean SR
     # 0.383 against 0.367 for K 4 and 0.317 for 16; docs/sweeps.md), its 2.3 s call charged in real time.
     "MPD": {"planner": "mpd", **EXTENDED_INFERENCE, **MOVING_OBSTACLE_INFERENCE, "plan_candidates": 64},
-    "MPD+Refine": {"planner": "mpd_refine", **EXTENDED_INFERENCE, **MOVING_OBSTACLE_INFERENCE},
+    # Best of 16 at every re-plan, the paper's m 2 (validation, a coordinate search over m at K 4, then K at m 2:
+    # 0.917 mean SR, tied with K 64 in 40 % of its time per call, against 0.900 for K 4; docs/sweeps.md).
+    "MPD+Refine": {"planner": "mpd_refine", **EXTENDED_INFERENCE, **MOVING_OBSTACLE_INFERENCE, "plan_candidates": 16},
     "CAPE (paper)": {"planner": "cape", **PAPER_INFERENCE},
     "CAPE": {"planner": "cape", **EXTENDED_INFERENCE, **MOVING_OBSTACLE_INFERENCE, **CAPE_SCHEDULE},
     # Classical anchors (evaluation/classical.py): OMPL RRTConnect, no checkpoint; the first sees the

@@ -79,7 +79,8 @@ def test_wrist_rows_plan_without_the_arm_links_and_full_rows_with_them(main_job_
         full = extended and not job.task.endswith("_wrist")
         assert effective["obstacle_motion"] == (MOVING_OBSTACLE_INFERENCE["obstacle_motion"] if full else "none")
         if extended:  # the extended rows keep their own K on every cell, the wrist ones included
-            assert effective["plan_candidates"] == (64 if job.method == "MPD" else 4), (job.method, job.task)
+            swept = {"MPD": 64, "MPD+Refine": 16}  # their validation sweeps' best K (docs/sweeps.md)
+            assert effective["plan_candidates"] == swept.get(job.method, 4), (job.method, job.task)
         if extended and job.task.endswith("_wrist"):
             assert effective["collision_geometry"] == "hand_wrist_sphere", (job.method, job.task)
 
