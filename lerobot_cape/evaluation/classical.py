@@ -60,9 +60,9 @@ class ClassicalPlannerConfig:
     """Settings of the classical planners (`planner` picks one of CLASSICAL_PLANNERS).
 
     m: also re-plan every m emitted waypoints (observed cloud only); None (default): only when newly seen
-        points invalidate the rest of the path, as a sense-plan-act planner does (re-planning every m
-        waypoints gained no episode on validation and a fresh RRTConnect path wanders; the runs:
-        docs/configuration.md).
+        points invalidate the rest of the path, as a sense-plan-act planner does. The Table I row uses 8,
+        its validation sweep's best rule over Env1, Env3 wrist and the crossing scene (docs/sweeps.md; an
+        earlier 10-episode check on static scenes alone had found no gain: docs/configuration.md).
     plan_time_limit_s: wall-clock limit of one plan (observed cloud only; the true-geometry plan is
         bounded by `max_validity_checks` alone, so it is reproducible on any machine).
     max_validity_checks: OMPL's budget per plan, counted in validity checks.

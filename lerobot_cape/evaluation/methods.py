@@ -73,7 +73,9 @@ FULL_REGIME_ONLY: tuple[str, ...] = ("arm_links", "arm_margin", *MOVING_OBSTACLE
 # refinements escalated (median 202 ms against 12 ms, `cape-benchmark-policy`), so the limited regime keeps the
 # paper's throughout (docs/beyond_the_paper.md, "Moving obstacles").
 CAPE_SCHEDULE: dict = {"m": 2, "delta": 2, "moving_m": 1, "moving_delta": 4}
-FULL_REGIME_ONLY = (*FULL_REGIME_ONLY, *CAPE_SCHEDULE)
+# Only its switch is: its still-cloud m 2, delta 2 are the paper's, which the limited regime keeps anyway (and
+# another row's m, OMPL's below, holds in both regimes).
+FULL_REGIME_ONLY = (*FULL_REGIME_ONLY, "moving_m", "moving_delta")
 
 # LeRobot's own Diffusion Policy (`lerobot-train --policy.type=diffusion`, its own checkpoint), run as policy
 # type `cape_dp_guidance`: with the collision guidance (the paper's DP+Guidance) and without it (plain DP).
@@ -96,7 +98,9 @@ METHODS: dict[str, dict] = {
     # Classical anchors (evaluation/classical.py): OMPL RRTConnect, no checkpoint; the first sees the
     # layout's true obstacles (an upper bound), the second only the point cloud the policies receive.
     "OMPL (true geometry)": {"planner": "ompl_true_geometry"},
-    "OMPL (observed cloud)": {"planner": "ompl_observed_cloud"},
+    # Also re-plans every 8 waypoints, not only when newly seen points block the path (validation sweep, stage one
+    # at 0.25 s: 0.533 mean SR against 0.467 for that alone; at its 1 s budget 0.633; docs/sweeps.md).
+    "OMPL (observed cloud)": {"planner": "ompl_observed_cloud", "m": 8},
 }
 
 

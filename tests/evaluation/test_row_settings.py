@@ -15,6 +15,7 @@ from lerobot_cape.evaluation.methods import (
     TABLE_CELLS,
     effective_settings,
     inference_defaults,
+    method_settings,
 )
 from lerobot_cape.evaluation.reproduce import checkpoint_inference, plan_jobs, resolve_config
 from lerobot_cape.evaluation.runner import ENV_TYPE, load_policy, run_job
@@ -113,3 +114,12 @@ def test_a_record_without_the_settings_that_ran_is_run_again(main_job_checkpoint
     path.write_text(json.dumps(old) + "\n")
     (rerun,) = run_job(main_job_checkpoint, job, tmp_path, env, show_progress=False)
     assert json.loads(path.read_text())["effective"] == rerun.effective == record.effective
+
+
+def test_a_rows_own_replan_period_holds_in_both_regimes_and_only_capes_moving_schedule_is_full_regime_only():
+    for cell in TABLE_CELLS:
+        assert method_settings("OMPL (observed cloud)", cell.task)["m"] == 8, cell.task  # its sweep's rule
+        cape = method_settings("CAPE", cell.task)
+        assert (cape["m"], cape["delta"]) == (2, 2), cell.task
+        wrist = cell.task.endswith("_wrist")
+        assert ("moving_m" in cape) is not wrist and ("arm_links" in cape) is not wrist, cell.task
