@@ -15,6 +15,14 @@ OMPL rows); a row of another kind is refused under it. It is what `"latency": {"
 "calibration": "<file>"}` in cape-reproduce's config reads; the results record its content. The
 process's first call of each kind (lazy set-up) is left out, as LeRobot's latency tracker leaves out
 warm-up.
+
+    cape-calibrate-latency --policy-path ... --dp-policy-path results/dp_guidance --methods DP,DP+Guidance \\
+        --extend latency_calibration.json --out latency_calibration.json
+
+`--extend FILE` adds the unit costs of the kinds of planner FILE lacks (e.g. the DP rows', timed once their
+checkpoint exists), fitted with FILE's own unit costs held fixed: every latency modelled under FILE stays what
+it was, so episodes already run under it keep their meaning. FILE's content is kept as it was; the extension's
+fit is added under `extensions`.
 """
 
 from __future__ import annotations
@@ -91,17 +99,23 @@ def _features(calls: list[PlannerCall], columns: list[str]) -> np.ndarray:
                       else call.work.get(item, 0) for item in columns] for call in calls])
 
 
-def fit_unit_costs(calls: list[PlannerCall], exercised_only: bool = False) -> dict[str, float]:
+def fit_unit_costs(calls: list[PlannerCall], exercised_only: bool = False,
+                   fixed: dict[str, float] | None = None) -> dict[str, float]:
     """Seconds per unit (`realtime.ROW_UNIT_COSTS` of the calls' kinds) minimising the calls' squared relative
     error, all >= 0. A unit no call counted fits as 0 (`unexercised` names them), or is left out if
-    `exercised_only`."""
+    `exercised_only`. The units in `fixed` keep their given costs (the calls' time they account for is taken
+    off before the fit) and are not returned."""
     if not calls:
         raise ValueError("calls: expected at least one measured planner call, got none")
-    columns = _columns(calls)
+    fixed = fixed or {}
+    columns = [item for item in _columns(calls) if item not in fixed]
     if exercised_only:
         columns = [item for item in columns if item not in unexercised(calls)]
-    features, wall = _features(calls, columns), np.array([call.latency_s for call in calls])
-    costs, _ = nnls(features / wall[:, None], np.ones(len(calls)))
+    wall = np.array([call.latency_s for call in calls])
+    fixed_columns = [item for item in _columns(calls) if item in fixed]
+    accounted = (_features(calls, fixed_columns) @ np.array([fixed[item] for item in fixed_columns])
+                 if fixed_columns else np.zeros(len(calls)))
+    costs, _ = nnls(_features(calls, columns) / wall[:, None], 1.0 - accounted / wall)
     return dict(zip(columns, (float(c) for c in costs), strict=True))
 
 
@@ -129,28 +143,65 @@ def calibrate(calls: list[tuple[str, PlannerCall]]) -> dict:
     model = LatencyModel(unit_costs)
     # Fitted on every other call; a unit cost those calls never exercise falls back to the full fit's.
     held_out = LatencyModel({**unit_costs, **fit_unit_costs(planner_calls[0::2], exercised_only=True)})
+    return {
+        "version": CALIBRATION_VERSION,
+        "unit_costs": unit_costs,
+        "fit": _fit(model, held_out, calls),
+        "machine": _machine(),
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+    }
+
+
+def extend(existing: dict, calls: list[tuple[str, PlannerCall]]) -> dict:
+    """`existing` (a calibration's content) with the unit costs it lacks of the calls' kinds, fitted with its own
+    held fixed, and the extension's fit (agreement on these calls, in sample and held out) under `extensions`."""
+    LatencyModel.from_calibration(existing, "--extend")  # a valid calibration of this version
+    fixed = existing["unit_costs"]
+    planner_calls = [call for _, call in calls]
+    added = fit_unit_costs(planner_calls, fixed=fixed)
+    if not added:
+        rows = list(dict.fromkeys(method for method, _ in calls))
+        raise ValueError(f"--extend: expected rows whose unit costs the calibration lacks, got {rows}, every one "
+                         f"of whose unit costs it has")
+    model = LatencyModel({**fixed, **added})
+    held_out = LatencyModel({**fixed, **added, **fit_unit_costs(planner_calls[0::2], exercised_only=True,
+                                                                  fixed=fixed)})
+    extension = {"unit_costs": added, "fit": _fit(model, held_out, calls), "machine": _machine(),
+                 "torch_threads": torch.get_num_threads(), "torch": torch.__version__}
+    return {**existing, "unit_costs": {**fixed, **added},
+            "extensions": [*existing.get("extensions", []), extension]}
+
+
+def _fit(model: LatencyModel, held_out: LatencyModel, calls: list[tuple[str, PlannerCall]]) -> dict:
+    planner_calls = [call for _, call in calls]
     per_row = {}
     for method in dict.fromkeys(method for method, _ in calls):
         row = [call for m, call in calls if m == method]
         per_row[method] = {"calls": len(row),
                            "measured_mean_s": float(np.mean([c.latency_s for c in row])),
                            "modelled_mean_s": float(np.mean([model.seconds(c.work, c.kind) for c in row]))}
-    return {
-        "version": CALIBRATION_VERSION,
-        "unit_costs": unit_costs,
-        "fit": {"in_sample": agreement(model, planner_calls),
-                "held_out": agreement(held_out, planner_calls[1::2]) if len(planner_calls) > 1 else None,
-                "rows": per_row, "unexercised": unexercised(planner_calls)},
-        "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.platform()}",
-        "torch_threads": torch.get_num_threads(),
-        "torch": torch.__version__,
-    }
+    return {"in_sample": agreement(model, planner_calls),
+            "held_out": agreement(held_out, planner_calls[1::2]) if len(planner_calls) > 1 else None,
+            "rows": per_row, "unexercised": unexercised(planner_calls)}
+
+
+def _machine() -> str:
+    return f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.platform()}"
 
 
 def report(calibration: dict) -> str:
-    fit = calibration["fit"]
     lines = ["unit costs (seconds per unit):"]
     lines += [f"  {item:16s} {cost:.3e}" for item, cost in calibration["unit_costs"].items()]
+    lines += _report_fit(calibration["fit"])
+    for extension in calibration.get("extensions", []):
+        lines.append(f"extended with {sorted(extension['unit_costs'])}, the rest held fixed:")
+        lines += _report_fit(extension["fit"])
+    return "\n".join(lines)
+
+
+def _report_fit(fit: dict) -> list[str]:
+    lines = []
     for name in ("in_sample", "held_out"):
         a = fit[name]
         if a is not None:
@@ -162,7 +213,7 @@ def report(calibration: dict) -> str:
     if fit.get("unexercised"):
         lines.append(f"warning: no timed call counted {fit['unexercised']}; their unit costs are 0 here (time a "
                      f"row that does)")
-    return "\n".join(lines)
+    return lines
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -178,7 +229,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--max-episode-steps", type=int, default=None)
     parser.add_argument("--point-cloud-size", type=int, default=None)
     parser.add_argument("--out", type=Path, default=Path("latency_calibration.json"))
+    parser.add_argument("--extend", type=Path, default=None, metavar="FILE",
+                        help="a calibration to add the timed rows' missing unit costs to, its own held fixed")
     args = parser.parse_args(argv)
+    existing = None
+    if args.extend is not None:
+        if not args.extend.is_file():
+            raise SystemExit(f"--extend: expected a calibration file, got {str(args.extend)!r}, no such file")
+        existing = json.loads(args.extend.read_text())
     os.environ.setdefault("MUJOCO_GL", "egl")
     env_kwargs = {name: value for name, value in (("max_episode_steps", args.max_episode_steps),
                                                   ("point_cloud_size", args.point_cloud_size)) if value is not None}
@@ -186,12 +244,22 @@ def main(argv: list[str] | None = None) -> None:
         methods = [*DEFAULT_METHODS, *(DP_METHODS if args.dp_policy_path is not None else ())]
     else:
         methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    if existing is not None:
+        LatencyModel.from_calibration(existing, str(args.extend))  # refused before anything is timed
     calls = measure_calls(args.policy_path, methods, args.task, args.episodes, env_kwargs, args.dp_policy_path)
-    calibration = {**calibrate(calls), "policy_path": str(args.policy_path), "task": args.task,
-                   "dp_policy_path": None if args.dp_policy_path is None else str(args.dp_policy_path),
-                   "methods": methods, "episodes": args.episodes}
+    timed = {"policy_path": str(args.policy_path), "task": args.task,
+             "dp_policy_path": None if args.dp_policy_path is None else str(args.dp_policy_path),
+             "methods": methods, "episodes": args.episodes}
+    if existing is None:
+        calibration = {**calibrate(calls), **timed}
+    else:
+        calibration = extend(existing, calls)
+        calibration["extensions"][-1].update(timed)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(calibration, indent=2))
+    # Written whole, then moved into place: an interrupted write never leaves half a calibration.
+    partial = args.out.with_name(args.out.name + ".partial")
+    partial.write_text(json.dumps(calibration, indent=2))
+    partial.replace(args.out)
     print(report(calibration))
     print(f"[cape-calibrate-latency] wrote {args.out}")
 

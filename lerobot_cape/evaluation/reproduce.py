@@ -63,6 +63,7 @@ STAGE_TIMES = "stage_times.json"  # wall time of each stage, kept across resumed
 # network's; a rerun into the same folder reuses it (its tables stay identical).
 AUTO_CALIBRATION = "auto"
 CALIBRATION_FILE = "latency_calibration.json"
+INVOCATIONS = "invocations.jsonl"  # every invocation of a run folder: command, commit, start
 # Studies whose jobs carry their own latency (possibly none); the config's top-level `latency` is the others'.
 REALTIME_STUDIES = ("realtime", "latency_sweep")
 
@@ -352,16 +353,29 @@ def calibrate_latency_stage(config: dict, out: Path, jobs: list[Job], policy_pat
     """`out`/latency_calibration.json, made by cape-calibrate-latency on this run's checkpoints when a job's
     latency asks for it (calibration "auto") and it does not exist yet; on validation layouts (it times
     planning work, and chooses nothing the evaluation layouts may see); and whether it was made now. None when
-    no job asks."""
+    no job asks. A file made without some job's kind of planner (a run first invoked without the DP rows'
+    checkpoint) is extended with those rows' unit costs, its own held fixed, so that the latencies of the
+    episodes already run under it stay what they were."""
+    from lerobot_cape.evaluation.realtime import LatencyModel, planner_kind_of
+
     path = out / CALIBRATION_FILE
     wanted = [j for j in jobs if j.latency.get("calibration") == str(path)]
     if not wanted:
         return None, False
-    if path.exists():
-        print(f"[calibrate] reusing {path}")
-        return path, False
-    calibration = config.get("realtime", {}).get("calibration", {})
     rows = list(dict.fromkeys(j.method for j in wanted))
+    extend = []
+    if path.exists():
+        model = LatencyModel.load(path)
+        extend = [m for m in rows if not _has_costs(model, planner_kind_of(METHODS[m]["planner"]))]
+        if not extend:
+            print(f"[calibrate] reusing {path}")
+            return path, False
+        print(f"[calibrate] {path} has no unit costs for {extend}: timing them, its own held fixed", flush=True)
+        rows = extend
+    calibration = config.get("realtime", {}).get("calibration", {})
+    if extend and dp_paths.get(None) is None and all(METHODS[m]["planner"] in DIFFUSION_POLICY_PLANNERS
+                                                     for m in rows):
+        return path, False  # no DP checkpoint to time: the DP jobs are not in this run
     if policy_path is None and any(METHODS[m]["planner"] not in CLASSICAL_PLANNERS + tuple(DIFFUSION_POLICY_PLANNERS)
                                    for m in rows):
         raise SystemExit("[calibrate] the real-time jobs need a cape checkpoint to calibrate on, got none")
@@ -374,12 +388,21 @@ def calibrate_latency_stage(config: dict, out: Path, jobs: list[Job], policy_pat
                "--out", str(path)]
     if dp_path is not None:
         command += ["--dp-policy-path", str(dp_path)]
+    if extend:
+        command += ["--extend", str(path)]
     env = config.get("env", {})
     for key in ("max_episode_steps", "point_cloud_size"):
         if key in env:
             command += [f"--{key.replace('_', '-')}", str(env[key])]
-    _run(command, out / "calibrate_latency.log", extra_env={"CAPE_LAYOUT_SPLIT": "validation"})
+    log = out / ("calibrate_latency.log" if not extend else f"calibrate_latency.extend.{int(time.time())}.log")
+    _run(command, log, extra_env={"CAPE_LAYOUT_SPLIT": "validation"})
     return path, True
+
+
+def _has_costs(model, kind: str) -> bool:
+    from lerobot_cape.evaluation.realtime import ROW_UNIT_COSTS
+
+    return all(item in model.unit_costs for item in ROW_UNIT_COSTS[kind])
 
 
 def figure_jobs(config: dict, seed: int) -> list[Job]:
@@ -590,6 +613,8 @@ def adopt_records(source: Path, out: Path, policy_path: Path | None) -> int:
         print(f"[eval] not adopting {source}: its records were made with network {made_with}, this run evaluates "
               f"{digest}", flush=True)
         return 0
+    if not _adopt_calibration(source, out):
+        return 0
     episodes = out / "episodes"
     episodes.mkdir(parents=True, exist_ok=True)
     copied = 0
@@ -605,6 +630,30 @@ def adopt_records(source: Path, out: Path, policy_path: Path | None) -> int:
         shutil.copyfile(made_with_path, out / NETWORK_RECORD)
     print(f"[eval] adopted the records of {copied} jobs from {source}", flush=True)
     return copied
+
+
+def _adopt_calibration(source: Path, out: Path) -> bool:
+    """The latency calibration the records were made under (`source`'s, if it has one) becomes this run's, so that
+    its modelled latencies stay theirs: copied where this run has none, or has one it extends (the same unit costs
+    and fewer). False, adopting nothing, when this run's calibration gives another cost to some unit."""
+    carried, own = source / CALIBRATION_FILE, out / CALIBRATION_FILE
+    if not carried.is_file():
+        return True
+    if not own.is_file():
+        out.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(carried, own)
+        return True
+    carried_costs = json.loads(carried.read_text())["unit_costs"]
+    own_costs = json.loads(own.read_text())["unit_costs"]
+    shared = set(carried_costs) & set(own_costs)
+    if any(carried_costs[item] != own_costs[item] for item in shared):
+        print(f"[eval] not adopting {source}: its records were made under another latency calibration than "
+              f"{own}", flush=True)
+        return False
+    if set(carried_costs) > set(own_costs):  # the carried one extends this run's
+        shutil.move(own, own.with_name(f"{own.name}.replaced.{int(time.time())}"))
+        shutil.copyfile(carried, own)
+    return True
 
 
 def _same_setting(got, expected) -> bool:
@@ -871,6 +920,15 @@ def prepare_checkpoints(config: dict, out: Path, jobs: list[Job], clock: StageCl
     return policy_path, dp_paths, [j for j in jobs if j not in dp_jobs or job_dp_chunk(j) in dp_paths]
 
 
+def log_invocation(out: Path, command: str) -> list[dict]:
+    """Appends this invocation (its command, commit and start) to `out`/invocations.jsonl; returns them all."""
+    path = out / INVOCATIONS
+    with path.open("a") as log:
+        log.write(json.dumps({"command": command, "commit": source_commit(),
+                              "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}) + "\n")
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
 def source_commit() -> str | None:
     """The git commit the package runs from ("+changes" when the tree differs from it), None outside a
     checkout (an installed wheel)."""
@@ -918,6 +976,8 @@ def main(argv: list[str] | None = None) -> None:
     config = {**config, "env": {**config.get("env", {}), "layout_split": split}}
     print(f"[cape-reproduce] config {config_path.name}, {split} layouts: {config.get('description', '')}", flush=True)
 
+    command = " ".join(["cape-reproduce", *(argv if argv is not None else sys.argv[1:])])
+    invocations = log_invocation(args.out, command)
     if args.adopt_cape_training is not None:
         adopt_training(args.adopt_cape_training, args.out, config)
     clock = StageClock(args.out)
@@ -965,7 +1025,9 @@ def main(argv: list[str] | None = None) -> None:
     stages = {k: v for k, v in clock.times.items()
               if not args.policy_path or k in ("eval_s", "data_s", "calibrate_s") or k.startswith("train_dp")}
     run_info = {
-        "command": " ".join(["cape-reproduce", *(argv if argv is not None else sys.argv[1:])]),
+        "command": command,
+        # A run resumed over several invocations may span commits: each one's, in order.
+        "invocations": invocations,
         "config": config_path.name,
         "layout_split": split,
         "settings": config,

@@ -71,3 +71,38 @@ def test_a_run_keeps_the_network_it_recorded_first(tmp_path, capsys):
     record_network(out, checkpoint(tmp_path / "second", 2.0))
     assert json.loads((out / NETWORK_RECORD).read_text())["policy_path"] == str(first)
     assert "reused as they are" in capsys.readouterr().out
+
+
+def write_calibration(folder, **unit_costs):
+    from lerobot_cape.evaluation.reproduce import CALIBRATION_FILE
+
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / CALIBRATION_FILE).write_text(json.dumps({"version": 1, "unit_costs": unit_costs}))
+    return folder / CALIBRATION_FILE
+
+
+def test_real_time_records_bring_their_latency_calibration_and_refuse_a_run_with_another(tmp_path, capsys):
+    # Their modelled latencies were charged at the carried file's unit costs: the run must charge the same.
+    network = checkpoint(tmp_path / "ckpt", 1.0)
+    source = carried_run(tmp_path, network, {"realtime-a": 3})
+    carried = write_calibration(source, call=1e-3, network_calls=2e-3)
+    fresh = tmp_path / "fresh"
+    assert adopt_records(source, fresh, network) == 1
+    assert (fresh / carried.name).read_text() == carried.read_text()
+
+    extended = tmp_path / "extended"  # this run's file adds the DP rows' costs to the same ones: kept
+    own = write_calibration(extended, call=1e-3, network_calls=2e-3, dp_call=5e-3)
+    assert adopt_records(source, extended, network) == 1
+    assert json.loads(own.read_text())["unit_costs"]["dp_call"] == 5e-3
+
+    older = tmp_path / "older"  # this run's file lacks what the carried one added: the carried one replaces it
+    write_calibration(older, call=1e-3)
+    assert adopt_records(source, older, network) == 1
+    assert (older / carried.name).read_text() == carried.read_text()
+    assert len(list(older.glob(f"{carried.name}.replaced.*"))) == 1
+
+    other = tmp_path / "other"
+    write_calibration(other, call=3e-3, network_calls=2e-3)
+    assert adopt_records(source, other, network) == 0
+    assert not (other / "episodes").exists()
+    assert "another latency calibration" in capsys.readouterr().out

@@ -113,3 +113,33 @@ def test_a_given_calibration_missing_a_rows_unit_costs_is_refused(tmp_path):
     with pytest.raises(ValueError, match=r"latency.calibration: unit_costs: expected every unit cost of .*'cape'"):
         plan_jobs({"realtime": {"episodes": 2, "tasks": ["crossing_full"], "methods": ["CAPE"],
                                 "latency": {"mode": "modelled", "calibration": str(calibration)}}}, tmp_path)
+
+
+def test_a_run_resumed_with_the_dp_checkpoint_extends_its_calibration_with_the_dp_rows(
+        tiny_cape_checkpoint, tiny_dp_checkpoint, tmp_path, capsys):
+    # First invoked without the DP rows' checkpoint (their rows left out), the run calibrated the others and ran
+    # episodes under that file; resumed with it, the DP rows' costs are added and no other cost moves.
+    from lerobot_cape.evaluation.realtime import LatencySettings
+    from lerobot_cape.evaluation.reproduce import calibrate_latency_stage
+
+    config = {"env": {"max_episode_steps": 12, "point_cloud_size": 256},
+              "realtime": {"episodes": 1, "tasks": ["medium_full"], "methods": ["CAPE (paper)", "DP"],
+                           "latency": {"mode": "modelled", "calibration": "auto"},
+                           "calibration": {"task": "concept_full", "episodes": 2}}}
+    jobs = [j for j in plan_jobs(config, tmp_path) if j.latency]
+    without_dp = [j for j in jobs if j.method != "DP"]
+    path, made = calibrate_latency_stage(config, tmp_path, without_dp, tiny_cape_checkpoint, {None: None})
+    assert made and path == tmp_path / CALIBRATION_FILE
+    first = json.loads(path.read_text())
+    assert "dp_call" not in first["unit_costs"]
+    assert calibrate_latency_stage(config, tmp_path, without_dp, tiny_cape_checkpoint, {None: None}) == (path, False)
+
+    assert calibrate_latency_stage(config, tmp_path, jobs, tiny_cape_checkpoint, {None: tiny_dp_checkpoint}) == (
+        path, True)
+    assert "has no unit costs for ['DP']" in capsys.readouterr().out
+    extended = json.loads(path.read_text())
+    assert {k: extended["unit_costs"][k] for k in first["unit_costs"]} == first["unit_costs"]
+    assert extended["extensions"][0]["methods"] == ["DP"]
+    LatencySettings.from_config(jobs[0].latency).require_planners(j.overrides["planner"] for j in jobs)
+    assert calibrate_latency_stage(config, tmp_path, jobs, tiny_cape_checkpoint, {None: tiny_dp_checkpoint}) == (
+        path, False)

@@ -120,6 +120,10 @@ def test_a_rerun_reuses_finished_stages_and_keeps_the_results(smoke_results):
     assert (run_after["data_s"], run_after["train_s"]) == (run_before["data_s"], run_before["train_s"]) > (0, 0)
     assert run_after["eval_s"] >= run_before["eval_s"]
     assert run_after["this_invocation_s"] < run_before["this_invocation_s"]
+    # each invocation of the folder, in order, with the commit it ran (a resumed run may span several)
+    assert len(run_after["invocations"]) == len(run_before["invocations"]) + 1
+    assert run_after["invocations"][:-1] == run_before["invocations"]
+    assert run_after["invocations"][-1]["command"].endswith(f"--out {smoke_results}")
 
 
 def _realtime_records(results: Path) -> list[dict]:
