@@ -111,7 +111,9 @@ def plan_jobs(config: dict, out: Path | None = None) -> list[Job]:
             for job in study_jobs]
     for settings in {json.dumps(j.latency, sort_keys=True) for j in jobs if j.study in REALTIME_STUDIES and j.latency}:
         settings = json.loads(settings)
-        if settings.get("calibration") is None or Path(settings["calibration"]).exists():
+        own = settings.get("calibration") == str((out or Path(".")) / CALIBRATION_FILE)
+        # The run's own ("auto") is made, or extended with the rows it lacks, by `calibrate_latency_stage`.
+        if settings.get("calibration") is None or (Path(settings["calibration"]).exists() and not own):
             require_latency_costs(settings, [j for j in jobs if j.latency == settings])
     # A real-time job identical to another study's (Table I's no-latency cells) runs once, as that one.
     unique = {}

@@ -126,13 +126,15 @@ def test_a_run_resumed_with_the_dp_checkpoint_extends_its_calibration_with_the_d
               "realtime": {"episodes": 1, "tasks": ["medium_full"], "methods": ["CAPE (paper)", "DP"],
                            "latency": {"mode": "modelled", "calibration": "auto"},
                            "calibration": {"task": "concept_full", "episodes": 2}}}
-    jobs = [j for j in plan_jobs(config, tmp_path) if j.latency]
+    planned = plan_jobs(config, tmp_path)
+    jobs = [j for j in planned if j.latency]
     without_dp = [j for j in jobs if j.method != "DP"]
     path, made = calibrate_latency_stage(config, tmp_path, without_dp, tiny_cape_checkpoint, {None: None})
     assert made and path == tmp_path / CALIBRATION_FILE
     first = json.loads(path.read_text())
     assert "dp_call" not in first["unit_costs"]
     assert calibrate_latency_stage(config, tmp_path, without_dp, tiny_cape_checkpoint, {None: None}) == (path, False)
+    assert plan_jobs(config, tmp_path) == planned  # resumed, the run plans its DP jobs under the partial file
 
     assert calibrate_latency_stage(config, tmp_path, jobs, tiny_cape_checkpoint, {None: tiny_dp_checkpoint}) == (
         path, True)
