@@ -31,6 +31,7 @@ import argparse
 import json
 import os
 import platform
+import time
 from pathlib import Path
 
 import numpy as np
@@ -40,12 +41,17 @@ from scipy.optimize import nnls
 from lerobot_cape.evaluation.realtime import (
     CALIBRATION_VERSION,
     CALL_OVERHEADS,
+    NETWORK_PASS_TABLE,
     ROW_UNIT_COSTS,
     LatencyModel,
     LatencySettings,
     PlannerCall,
     RealTimeExecutor,
 )
+from lerobot_cape.policy.work import NETWORK_PASSES_AT
+
+# The denoising network's passes are timed at these batch sizes, and at any other a timed call used.
+PASS_BATCH_SIZES = (1, 2, 4, 8, 16, 32, 64)
 
 DEFAULT_METHODS = ("CAPE", "MPD+Refine", "CAPE (paper)", "OMPL (true geometry)", "OMPL (observed cloud)")
 DP_METHODS = ("DP", "DP+Guidance")  # timed when --dp-policy-path gives their checkpoint
@@ -88,6 +94,48 @@ def measure_calls(policy_path: str | Path, methods, task: str, episodes: int,
     return calls
 
 
+def batch_sizes(calls: list[PlannerCall]) -> list[int]:
+    """Every batch size the network ran at in `calls`, with PASS_BATCH_SIZES."""
+    used = {int(item[len(NETWORK_PASSES_AT):]) for call in calls for item, n in call.work.items()
+            if item.startswith(NETWORK_PASSES_AT) and n}
+    return sorted(used | set(PASS_BATCH_SIZES))
+
+
+def time_network_passes(policy_path: str | Path, sizes, repeats: int = 30) -> dict[int, float]:
+    """Seconds of one pass of the checkpoint's denoising network at each batch size (median of `repeats`, one
+    torch thread, the path planning takes: the traced network on a conditioned context, no autograd)."""
+    from lerobot_cape.policy.diffusion import TaskContext
+    from lerobot_cape.policy.modeling_cape import CapePolicy
+
+    torch.set_num_threads(1)
+    model = CapePolicy.from_pretrained(str(policy_path)).eval().model
+    config, generator = model.config, torch.Generator().manual_seed(0)
+    table = {}
+    for size in sizes:
+        def draw(*shape):
+            return torch.randn(*shape, generator=generator)
+
+        with torch.no_grad():
+            context = model.condition(TaskContext(draw(size, config.pose_dim), draw(size, config.pose_dim),
+                                                  draw(size, config.history_length, config.pose_dim)))
+            tau = draw(size, config.horizon, config.pose_dim)
+            model.eps(tau, 1, context)  # the trace for this size, made on first use
+            times = []
+            for _ in range(repeats):
+                started = time.perf_counter()
+                model.eps(tau, 1, context)
+                times.append(time.perf_counter() - started)
+        table[size] = float(np.median(times))
+    return table
+
+
+def _network_seconds(calls: list[PlannerCall], table: dict[int, float]) -> np.ndarray:
+    model = LatencyModel({}, network_pass_s=table)
+    return np.array([sum(n * model.pass_seconds(int(item[len(NETWORK_PASSES_AT):]))
+                         for item, n in call.work.items() if item.startswith(NETWORK_PASSES_AT) and n)
+                     for call in calls])
+
+
 def _columns(calls: list[PlannerCall]) -> list[str]:
     """The unit costs the calls can fit: every unit cost of each kind of planner among them."""
     kinds = dict.fromkeys(call.kind for call in calls)
@@ -100,11 +148,12 @@ def _features(calls: list[PlannerCall], columns: list[str]) -> np.ndarray:
 
 
 def fit_unit_costs(calls: list[PlannerCall], exercised_only: bool = False,
-                   fixed: dict[str, float] | None = None) -> dict[str, float]:
+                   fixed: dict[str, float] | None = None,
+                   network_pass_s: dict[int, float] | None = None) -> dict[str, float]:
     """Seconds per unit (`realtime.ROW_UNIT_COSTS` of the calls' kinds) minimising the calls' squared relative
     error, all >= 0. A unit no call counted fits as 0 (`unexercised` names them), or is left out if
-    `exercised_only`. The units in `fixed` keep their given costs (the calls' time they account for is taken
-    off before the fit) and are not returned."""
+    `exercised_only`. The units in `fixed` keep their given costs, and the network's passes cost what
+    `network_pass_s` says (the calls' time they account for is taken off before the fit); neither is returned."""
     if not calls:
         raise ValueError("calls: expected at least one measured planner call, got none")
     fixed = fixed or {}
@@ -115,6 +164,8 @@ def fit_unit_costs(calls: list[PlannerCall], exercised_only: bool = False,
     fixed_columns = [item for item in _columns(calls) if item in fixed]
     accounted = (_features(calls, fixed_columns) @ np.array([fixed[item] for item in fixed_columns])
                  if fixed_columns else np.zeros(len(calls)))
+    if network_pass_s:
+        accounted = accounted + _network_seconds(calls, network_pass_s)
     costs, _ = nnls(_features(calls, columns) / wall[:, None], 1.0 - accounted / wall)
     return dict(zip(columns, (float(c) for c in costs), strict=True))
 
@@ -135,17 +186,21 @@ def agreement(model: LatencyModel, calls: list[PlannerCall]) -> dict[str, float]
             "total_ratio": float(modelled.sum() / measured.sum())}
 
 
-def calibrate(calls: list[tuple[str, PlannerCall]]) -> dict:
-    """The calibration file's content: unit costs from every call, and the fit's agreement on them and, for
-    calls held out (every other call, predicted by a fit on the rest), on unseen calls."""
+def calibrate(calls: list[tuple[str, PlannerCall]], network_pass_s: dict[int, float] | None = None) -> dict:
+    """The calibration file's content: unit costs from every call (the network's passes at `network_pass_s`,
+    timed by `time_network_passes`; needed when a cape row was timed), and the fit's agreement on them and,
+    for calls held out (every other call, predicted by a fit on the rest), on unseen calls."""
     planner_calls = [call for _, call in calls]
-    unit_costs = fit_unit_costs(planner_calls)
-    model = LatencyModel(unit_costs)
+    table = dict(network_pass_s or {})
+    unit_costs = fit_unit_costs(planner_calls, network_pass_s=table)
+    model = LatencyModel(unit_costs, network_pass_s=table)
     # Fitted on every other call; a unit cost those calls never exercise falls back to the full fit's.
-    held_out = LatencyModel({**unit_costs, **fit_unit_costs(planner_calls[0::2], exercised_only=True)})
+    held_out = LatencyModel({**unit_costs, **fit_unit_costs(planner_calls[0::2], exercised_only=True,
+                                                            network_pass_s=table)}, network_pass_s=table)
     return {
         "version": CALIBRATION_VERSION,
         "unit_costs": unit_costs,
+        **({NETWORK_PASS_TABLE: {str(size): seconds for size, seconds in sorted(table.items())}} if table else {}),
         "fit": _fit(model, held_out, calls),
         "machine": _machine(),
         "torch_threads": torch.get_num_threads(),
@@ -156,17 +211,18 @@ def calibrate(calls: list[tuple[str, PlannerCall]]) -> dict:
 def extend(existing: dict, calls: list[tuple[str, PlannerCall]]) -> dict:
     """`existing` (a calibration's content) with the unit costs it lacks of the calls' kinds, fitted with its own
     held fixed, and the extension's fit (agreement on these calls, in sample and held out) under `extensions`."""
-    LatencyModel.from_calibration(existing, "--extend")  # a valid calibration of this version
+    table = LatencyModel.from_calibration(existing, "--extend").network_pass_s  # a valid calibration, this version
     fixed = existing["unit_costs"]
     planner_calls = [call for _, call in calls]
-    added = fit_unit_costs(planner_calls, fixed=fixed)
+    added = fit_unit_costs(planner_calls, fixed=fixed, network_pass_s=table)
     if not added:
         rows = list(dict.fromkeys(method for method, _ in calls))
         raise ValueError(f"--extend: expected rows whose unit costs the calibration lacks, got {rows}, every one "
                          f"of whose unit costs it has")
-    model = LatencyModel({**fixed, **added})
+    model = LatencyModel({**fixed, **added}, network_pass_s=table)
     held_out = LatencyModel({**fixed, **added, **fit_unit_costs(planner_calls[0::2], exercised_only=True,
-                                                                  fixed=fixed)})
+                                                                  fixed=fixed, network_pass_s=table)},
+                            network_pass_s=table)
     extension = {"unit_costs": added, "fit": _fit(model, held_out, calls), "machine": _machine(),
                  "torch_threads": torch.get_num_threads(), "torch": torch.__version__}
     return {**existing, "unit_costs": {**fixed, **added},
@@ -193,6 +249,9 @@ def _machine() -> str:
 def report(calibration: dict) -> str:
     lines = ["unit costs (seconds per unit):"]
     lines += [f"  {item:16s} {cost:.3e}" for item, cost in calibration["unit_costs"].items()]
+    if calibration.get(NETWORK_PASS_TABLE):
+        lines.append("network pass (ms) by batch size: " + ", ".join(
+            f"{size}: {1e3 * seconds:.2f}" for size, seconds in calibration[NETWORK_PASS_TABLE].items()))
     lines += _report_fit(calibration["fit"])
     for extension in calibration.get("extensions", []):
         lines.append(f"extended with {sorted(extension['unit_costs'])}, the rest held fixed:")
@@ -251,7 +310,9 @@ def main(argv: list[str] | None = None) -> None:
              "dp_policy_path": None if args.dp_policy_path is None else str(args.dp_policy_path),
              "methods": methods, "episodes": args.episodes}
     if existing is None:
-        calibration = {**calibrate(calls), **timed}
+        rtc = [call for _, call in calls if call.kind == "rtc"]
+        table = time_network_passes(args.policy_path, batch_sizes(rtc)) if rtc else None
+        calibration = {**calibrate(calls, table), **timed}
     else:
         calibration = extend(existing, calls)
         calibration["extensions"][-1].update(timed)

@@ -79,7 +79,8 @@ from lerobot_cape.envs.panda_clutter_env import CONTROL_PERIOD
 from lerobot_cape.policy import work
 
 LATENCY_MODES = ("fixed", "modelled", "measured")
-CALIBRATION_VERSION = 1
+# 2: the denoising network's passes priced per batch size from a measured table (`network_pass_s`), not linearly.
+CALIBRATION_VERSION = 2
 # The kinds of planner the executor runs: LeRobot's RTC interface (the cape rows), chunked policies
 # without it (DP, DP+Guidance) and waypoint planners (the OMPL rows).
 RTC, CHUNKED, WAYPOINT = "rtc", "chunked", "waypoint"
@@ -87,8 +88,12 @@ RTC, CHUNKED, WAYPOINT = "rtc", "chunked", "waypoint"
 CALL_OVERHEAD = "call"
 CALL_OVERHEADS = {RTC: CALL_OVERHEAD, CHUNKED: "dp_call", WAYPOINT: "ompl_call"}
 _SHARED_COST_ITEMS = ("cost_gradients", "nearest_queries", "nearest_points")
-# The unit costs of the cape rows (CAPE, MPD, MPD+Refine, CAPE (paper)).
-UNIT_COSTS = (CALL_OVERHEAD, "network_calls", "network_rows", *_SHARED_COST_ITEMS, "arm_predictions")
+# The unit costs of the cape rows (CAPE, MPD, MPD+Refine, CAPE (paper)). Their network passes are priced by the
+# calibration's `network_pass_s` table, the measured seconds of one pass at each batch size: on a CPU a pass of
+# 64 trajectories costs about 12 times one of 1, not 64 times, so no cost per pass plus cost per row fits both.
+UNIT_COSTS = (CALL_OVERHEAD, *_SHARED_COST_ITEMS, "arm_predictions")
+NETWORK_PASS_TABLE = "network_pass_s"
+_TABLE_PRICED = ("network_calls", "network_rows")  # counted for the reports; priced per batch size instead
 # Every row's: a calibration holds those of the kinds it timed, and a row runs only with all of its kind's.
 ROW_UNIT_COSTS: dict[str, tuple[str, ...]] = {
     RTC: UNIT_COSTS,
@@ -115,19 +120,50 @@ class LatencyModel:
 
     unit_costs: dict[str, float]
     calibration: dict = field(default_factory=dict)
+    network_pass_s: dict[int, float] = field(default_factory=dict)  # batch size -> seconds of one pass
 
     def seconds(self, counts: dict[str, int], kind: str = RTC) -> float:
-        """A call's seconds: its kind's overhead and its counted work (every counted item needs a unit cost)."""
-        uncosted = [item for item, n in counts.items() if n and item not in self.unit_costs]
+        """A call's seconds: its kind's overhead and its counted work (every counted item needs a unit cost,
+        every batch size of the network's passes the table)."""
+        passes = {int(item[len(work.NETWORK_PASSES_AT):]): n for item, n in counts.items()
+                  if item.startswith(work.NETWORK_PASSES_AT) and n}
+        if counts.get("network_calls") and sum(passes.values()) != counts["network_calls"]:
+            raise ValueError(f"counts: expected the network's passes by batch size ({work.NETWORK_PASSES_AT}<B>) "
+                             f"for its {counts['network_calls']} passes, got {passes} (work counted before they "
+                             f"were kept)")
+        priced = {item: n for item, n in counts.items()
+                  if n and item not in _TABLE_PRICED and not item.startswith(work.NETWORK_PASSES_AT)}
+        uncosted = [item for item in priced if item not in self.unit_costs]
         if uncosted:
             raise ValueError(f"latency.calibration: unit_costs: expected a unit cost for every counted work "
                              f"item, got none for {uncosted} (recalibrate with cape-calibrate-latency)")
-        return self.unit_costs[CALL_OVERHEADS[kind]] + sum(self.unit_costs[item] * n for item, n in counts.items()
-                                                           if n)
+        network = sum(n * self.pass_seconds(batch) for batch, n in passes.items())
+        return self.unit_costs[CALL_OVERHEADS[kind]] + network + sum(self.unit_costs[item] * n
+                                                                     for item, n in priced.items())
+
+    def pass_seconds(self, batch: int) -> float:
+        """One network pass at `batch`: the table's, linear between its measured sizes and past the largest."""
+        table = self.network_pass_s
+        if not table:
+            raise ValueError(f"latency.calibration: {NETWORK_PASS_TABLE}: expected the network's seconds per pass "
+                             f"by batch size, got none (recalibrate with cape-calibrate-latency)")
+        if batch in table:
+            return table[batch]
+        sizes = sorted(table)
+        if batch < sizes[0] or len(sizes) == 1:
+            return table[sizes[0]] * batch / sizes[0]
+        below = max([b for b in sizes if b < batch] or sizes[:1])
+        above = min([b for b in sizes if b > batch] or sizes[-1:])
+        if above == below or batch > sizes[-1]:
+            below, above = sizes[-2], sizes[-1]
+        slope = (table[above] - table[below]) / (above - below)
+        return table[below] + slope * (batch - below)
 
     def require(self, kind: str, row: str) -> None:
         """Refuses a calibration without every unit cost of `row`'s kind of planner."""
         missing = [item for item in ROW_UNIT_COSTS[kind] if item not in self.unit_costs]
+        if kind == RTC and not self.network_pass_s:
+            missing.append(NETWORK_PASS_TABLE)
         if missing:
             raise ValueError(f"latency.calibration: unit_costs: expected every unit cost of {row} "
                              f"{list(ROW_UNIT_COSTS[kind])}, got none for {missing} (time that row with "
@@ -161,7 +197,7 @@ class LatencyModel:
             raise ValueError(f"{source}: unit_costs: expected only {list(ALL_UNIT_COSTS)}, got {unknown}")
         unit_costs = {item: _require_finite_non_negative(f"{source}: unit_costs.{item}", costs[item])
                       for item in ALL_UNIT_COSTS if item in costs}
-        return cls(unit_costs, data)
+        return cls(unit_costs, data, _pass_table(data, source, required=not partial[RTC]))
 
     @classmethod
     def load(cls, path: str | Path) -> LatencyModel:
@@ -174,6 +210,23 @@ class LatencyModel:
         except json.JSONDecodeError as error:
             raise ValueError(f"{path}: expected a JSON calibration, got unreadable JSON ({error})") from error
         return cls.from_calibration(data, str(path))
+
+
+def _pass_table(data: dict, source: str, required: bool) -> dict[int, float]:
+    """The calibration's `network_pass_s` ({"<batch size>": seconds}) as {int: float}; required with the cape rows'
+    unit costs."""
+    table = data.get(NETWORK_PASS_TABLE)
+    if table is None and not required:
+        return {}
+    if not isinstance(table, dict) or not table:
+        raise ValueError(f"{source}: {NETWORK_PASS_TABLE}: expected the network's seconds per pass by batch size "
+                         f"({{\"1\": 0.005, ...}}), got {table!r}")
+    parsed = {}
+    for size, seconds in table.items():
+        if not str(size).isdigit() or int(size) < 1:
+            raise ValueError(f"{source}: {NETWORK_PASS_TABLE}: expected batch sizes >= 1, got {size!r}")
+        parsed[int(size)] = _require_finite_non_negative(f"{source}: {NETWORK_PASS_TABLE}.{size}", seconds)
+    return parsed
 
 
 @dataclass(frozen=True)

@@ -224,11 +224,16 @@ def _plan_times(records: list[dict]) -> list[float]:
 
 def modelled_ms_per_call(records: list[dict], model) -> float | None:
     """The planning call of these episodes priced at a latency calibration (`realtime.LatencyModel`): the mean
-    call's counted work at its unit costs, as the real-time executor would charge it; None without the counts."""
+    call's counted work at its unit costs, as the real-time executor would charge it; None without the counts
+    (or, from before they were kept, the batch sizes of the network's passes, which the model prices)."""
     from lerobot_cape.evaluation.realtime import planner_kind_of
+    from lerobot_cape.policy.work import NETWORK_PASSES_AT
 
     calls = sum(len(r["first_plan_s"]) + len(r["refinement_s"]) for r in records)
     if not calls or any(r.get("work") is None for r in records):
+        return None
+    if any(r["work"].get("network_calls") and not any(k.startswith(NETWORK_PASSES_AT) for k in r["work"])
+           for r in records):
         return None
     total: dict[str, int] = defaultdict(int)
     for r in records:

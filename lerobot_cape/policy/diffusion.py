@@ -236,8 +236,7 @@ def guided_denoising(
     for step in range(t, 0, -1):
         with torch.no_grad():
             epsilon = eps_model(tau, step, network_context)
-        work.count("network_calls")
-        work.count("network_rows", tau.shape[0])
+        work.count_network_pass(tau.shape[0])
         mu = schedule.posterior_mean(tau, step, epsilon, clip_denoised)  # line 2, the Background equation
         noise = schedule.sigmas[step] * torch.randn_like(mu) if step > 1 else torch.zeros_like(mu)
         if step <= chi and guidance_scale > 0:  # line 3

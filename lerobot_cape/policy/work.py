@@ -17,6 +17,8 @@ WORK_ITEMS: dict[str, str] = {
     "nearest_queries": "nearest-obstacle searches (the guidance cost's and the prior-quality check's)",
     "nearest_points": "sphere centres looked up by those searches",
     "arm_predictions": "waypoints whose arm-link spheres were predicted from the joint angles",
+    # and, per batch size B the network ran at, `network_calls_b<B>`: its passes at that size (a pass's cost
+    # is far from linear in B on a CPU, so the latency model prices each size as measured).
     # Diffusion Policy's own network (DP, DP+Guidance: `dp_guidance`), a far larger U-Net than CAPE's.
     "dp_network_calls": "batched forward passes of Diffusion Policy's U-Net",
     "dp_network_rows": "chunks through those passes (the sum of their batch sizes)",
@@ -27,11 +29,20 @@ WORK_ITEMS: dict[str, str] = {
     "ik_solves": "inverse-kinematics solves (the OMPL rows' joints from observed poses)",
 }
 
+NETWORK_PASSES_AT = "network_calls_b"  # + the batch size: the passes of the denoising network at that size
+
 _COUNTS: dict[str, int] = dict.fromkeys(WORK_ITEMS, 0)
 
 
 def count(item: str, amount: int = 1) -> None:
-    _COUNTS[item] += int(amount)
+    _COUNTS[item] = _COUNTS.get(item, 0) + int(amount)
+
+
+def count_network_pass(batch: int) -> None:
+    """One pass of the denoising network over `batch` trajectories."""
+    count("network_calls")
+    count("network_rows", batch)
+    count(f"{NETWORK_PASSES_AT}{batch}")
 
 
 def snapshot() -> dict[str, int]:
@@ -39,5 +50,6 @@ def snapshot() -> dict[str, int]:
 
 
 def since(before: dict[str, int]) -> dict[str, int]:
-    """The work done since `before` (a `snapshot()`)."""
-    return {item: _COUNTS[item] - before[item] for item in WORK_ITEMS}
+    """The work done since `before` (a `snapshot()`): every item of WORK_ITEMS, and the batch sizes passed at."""
+    return {item: n - before.get(item, 0) for item, n in _COUNTS.items()
+            if item in WORK_ITEMS or n - before.get(item, 0)}

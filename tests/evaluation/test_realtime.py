@@ -21,6 +21,7 @@ from lerobot_cape.evaluation.reproduce import plan_jobs
 from lerobot_cape.evaluation.runner import ENV_TYPE, load_policy, run_job
 
 TASK, SEED, STEPS = "concept_full", 0, 10
+PASS_TABLE = {"1": 2e-3, "4": 4e-3, "16": 8e-3, "64": 2e-2}  # seconds of one network pass by batch size
 PERIOD_STEPS = 50  # physics steps of 2 ms in a 0.1 s control period
 
 
@@ -54,9 +55,9 @@ def _run(setup_made, latency: dict, seed=SEED, **hooks):
 
 
 def _calibration(tmp_path, **changes) -> str:
-    costs = {"call": 1e-3, "network_calls": 2e-3, "network_rows": 5e-4, "cost_gradients": 1e-3,
-             "nearest_queries": 1e-4, "nearest_points": 1e-6, "arm_predictions": 1e-4}
-    data = {"version": CALIBRATION_VERSION, "unit_costs": costs, **changes}
+    costs = {"call": 1e-3, "cost_gradients": 1e-3, "nearest_queries": 1e-4, "nearest_points": 1e-6,
+             "arm_predictions": 1e-4}
+    data = {"version": CALIBRATION_VERSION, "unit_costs": costs, "network_pass_s": PASS_TABLE, **changes}
     path = tmp_path / "calibration.json"
     path.write_text(json.dumps(data))
     return str(path)
@@ -172,7 +173,7 @@ def test_a_calibration_of_another_version_or_missing_a_unit_cost_is_refused(tmp_
         LatencyModel.load(_calibration(tmp_path, version=0))
     path = tmp_path / "partial.json"
     path.write_text(json.dumps({"version": CALIBRATION_VERSION, "unit_costs": {"call": 1e-3}}))
-    with pytest.raises(ValueError, match=r"unit_costs: expected every unit cost .*, got none for \['network_calls'"):
+    with pytest.raises(ValueError, match=r"unit_costs: expected every unit cost .*, got none for \['cost_gradients'"):
         LatencySettings.from_config({"mode": "modelled", "calibration": str(path)})
     with pytest.raises(ValueError, match="latency.calibration: expected a calibration file .* no such file"):
         LatencySettings.from_config({"mode": "modelled", "calibration": str(tmp_path / "missing.json")})

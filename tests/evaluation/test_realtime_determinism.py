@@ -36,7 +36,8 @@ def _run(out: Path, config: Path, cape: Path, dp: Path) -> dict:
 def test_two_runs_of_the_real_time_study_give_identical_episodes(tmp_path, tiny_cape_checkpoint, tiny_dp_checkpoint):
     calibration = tmp_path / "calibration.json"
     calibration.write_text(json.dumps({"version": CALIBRATION_VERSION,
-                                       "unit_costs": dict.fromkeys(ALL_UNIT_COSTS, 2e-4)}))
+                                       "unit_costs": dict.fromkeys(ALL_UNIT_COSTS, 2e-4),
+                                       "network_pass_s": {"1": 2e-3, "4": 5e-3, "16": 1e-2}}))
     config = tmp_path / "realtime.json"
     config.write_text(json.dumps({
         "env": {"max_episode_steps": 30, "layout_split": "validation"},

@@ -75,7 +75,8 @@ def _calibration(tmp_path, kinds=("rtc", "chunked", "waypoint")) -> str:
     costs = {item: cost for item, cost in costs.items()
              if any(item in ROW_UNIT_COSTS[kind] for kind in kinds)}
     path = tmp_path / f"calibration-{'-'.join(kinds)}.json"
-    path.write_text(json.dumps({"version": CALIBRATION_VERSION, "unit_costs": costs}))
+    table = {"network_pass_s": {"1": 1e-3, "4": 2e-3, "16": 4e-3}} if "rtc" in kinds else {}
+    path.write_text(json.dumps({"version": CALIBRATION_VERSION, "unit_costs": costs, **table}))
     return str(path)
 
 

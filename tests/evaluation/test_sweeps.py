@@ -166,14 +166,16 @@ def test_a_points_planning_call_is_priced_at_a_latency_calibration_from_its_coun
     from lerobot_cape.evaluation.realtime import LatencyModel
 
     records = [_record(16, "success", 0.5), _record(16, "collision", 0.7)]
-    records[0]["work"] = {"network_calls": 25, "network_rows": 100}
-    records[1]["work"] = {"network_calls": 25, "network_rows": 100, "cost_gradients": 10}
+    records[0]["work"] = {"network_calls": 25, "network_rows": 100, "network_calls_b4": 25}
+    records[1]["work"] = {"network_calls": 25, "network_rows": 100, "network_calls_b4": 25, "cost_gradients": 10}
     records[1]["refinement_s"] = [0.1]  # a second call: three in all
-    model = LatencyModel({"call": 0.002, "network_calls": 0.001, "network_rows": 0.0005, "cost_gradients": 0.003})
+    model = LatencyModel({"call": 0.002, "cost_gradients": 0.003}, network_pass_s={1: 0.001, 16: 0.004})
     point = sweep_summary(records, {"plan_candidates": [16]}, model)["points"][0]
-    # per call: 0.002 + (50 * 0.001 + 200 * 0.0005 + 10 * 0.003) / 3 s
-    assert point["modelled_ms_per_call"] == pytest.approx(1000 * (0.002 + (0.05 + 0.1 + 0.03) / 3))
+    # per call: 0.002 + (50 passes at batch 4 (0.0016 s, between the table's 1 and 16) + 10 * 0.003) / 3 s
+    assert point["modelled_ms_per_call"] == pytest.approx(1000 * (0.002 + (50 * 0.0016 + 0.03) / 3))
     assert sweep_summary(records, {"plan_candidates": [16]})["points"][0]["modelled_ms_per_call"] is None
+    del records[0]["work"]["network_calls_b4"]  # from before the passes' batch sizes were kept: not priced
+    assert sweep_summary(records, {"plan_candidates": [16]}, model)["points"][0]["modelled_ms_per_call"] is None
     del records[0]["work"]  # a record from before the counts were kept: not priced
     assert sweep_summary(records, {"plan_candidates": [16]}, model)["points"][0]["modelled_ms_per_call"] is None
 
@@ -271,7 +273,8 @@ def test_the_report_prices_each_points_planning_at_a_calibration(tiny_sweeps, ca
                for line in path.read_text().splitlines()]
     assert all(r["work"] for r in records)  # every row counted its planning work
     calibration = tmp_path / "calibration.json"
-    calibration.write_text(json.dumps({"version": CALIBRATION_VERSION, "unit_costs": dict.fromkeys(ALL_UNIT_COSTS, 1e-4)}))
+    calibration.write_text(json.dumps({"version": CALIBRATION_VERSION, "unit_costs": dict.fromkeys(ALL_UNIT_COSTS, 1e-4),
+                                       "network_pass_s": {"1": 1e-3, "4": 2e-3, "16": 4e-3}}))
     capsys.readouterr()
     report_main([str(out), "--sweeps", "--calibration", str(calibration)])
     page = capsys.readouterr().out
