@@ -12,9 +12,9 @@ prints how closely the fitted model reproduces the measured times: on the calls 
 every other call fitted without them, and per row. The file holds the unit costs of the kinds of
 planner it timed (`realtime.ROW_UNIT_COSTS`: the cape rows, the DP rows with `--dp-policy-path`, the
 OMPL rows); a row of another kind is refused under it. It is what `"latency": {"mode": "modelled",
-"calibration": "<file>"}` in cape-reproduce's config reads; the results record its content. The
-process's first call of each kind (lazy set-up) is left out, as LeRobot's latency tracker leaves out
-warm-up.
+"calibration": "<file>"}` in cape-reproduce's config reads; the results record its content. Each
+row first runs one untimed episode (a freshly loaded policy's lazy set-up and network traces), as LeRobot's
+latency tracker leaves out warm-up.
 
     cape-calibrate-latency --policy-path ... --dp-policy-path results/dp_guidance --methods DP,DP+Guidance \\
         --extend latency_calibration.json --out latency_calibration.json
@@ -72,7 +72,7 @@ def measure_calls(policy_path: str | Path, methods, task: str, episodes: int,
     executor = RealTimeExecutor(LatencySettings.from_config({"mode": "measured"}))
     env_cfg = make_env_config(ENV_TYPE, task=task, **(env_kwargs or {}))
     env = make_env(env_cfg, n_envs=1)[ENV_TYPE][0]
-    calls, warm = [], set()
+    calls = []
     for method in methods:
         if method not in METHODS:
             raise ValueError(f"methods: expected rows of {list(METHODS)}, got {method!r}")
@@ -82,14 +82,15 @@ def measure_calls(policy_path: str | Path, methods, task: str, episodes: int,
         policy, preprocessor, postprocessor = load_policy(path, env_cfg, method_settings(method, task))
         env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
         observer = _EpisodeObserver(policy, render=False, record_plans=False)  # the true-geometry planner's layout
-        for seed in spread_episodes(episodes):
+        seeds = spread_episodes(episodes)
+        # One untimed episode first: a freshly loaded policy traces its network at each batch size it meets and
+        # sets up lazily on its first calls, which would time as calls several times their work.
+        for timed, seed in ((False, seeds[0]), *((True, s) for s in seeds)):
             torch.manual_seed(seed)
             episode = executor.run_episode(env, policy, env_preprocessor, env_postprocessor, preprocessor,
                                            postprocessor, seed, on_reset=observer.on_reset)
-            for call in episode.calls:
-                if call.kind in warm:
-                    calls.append((method, call))
-                warm.add(call.kind)
+            if timed:
+                calls += [(method, call) for call in episode.calls]
     env.close()
     return calls
 
