@@ -162,7 +162,8 @@ def test_the_calibration_command_fits_the_dp_and_ompl_rows_unit_costs(tiny_cape_
     # either; the modelled times are what must agree.)
     rows = model.calibration["fit"]["rows"]
     # 12 control periods an episode, so that a loaded machine's slower calls still leave several per episode.
-    assert rows["DP+Guidance"]["calls"] >= 3 and rows["OMPL (true geometry)"]["calls"] == 2  # first: warm-up
+    # OMPL (true geometry) plans once an episode: 3 timed episodes, the untimed warm-up one before them not counted.
+    assert rows["DP+Guidance"]["calls"] >= 3 and rows["OMPL (true geometry)"]["calls"] == 3
     for row in rows.values():
         assert 0.3 < row["modelled_mean_s"] / row["measured_mean_s"] < 3.0
     # What the observed cloud would count was not timed: that row is refused under this file.
