@@ -43,6 +43,7 @@ from lerobot_cape.evaluation.realtime import (
     CALL_OVERHEADS,
     NETWORK_PASS_TABLE,
     ROW_UNIT_COSTS,
+    RTC,
     LatencyModel,
     LatencySettings,
     PlannerCall,
@@ -130,13 +131,6 @@ def time_network_passes(policy_path: str | Path, sizes, repeats: int = 30) -> di
     return table
 
 
-def _network_seconds(calls: list[PlannerCall], table: dict[int, float]) -> np.ndarray:
-    model = LatencyModel({}, network_pass_s=table)
-    return np.array([sum(n * model.pass_seconds(int(item[len(NETWORK_PASSES_AT):]))
-                         for item, n in call.work.items() if item.startswith(NETWORK_PASSES_AT) and n)
-                     for call in calls])
-
-
 def _columns(calls: list[PlannerCall]) -> list[str]:
     """The unit costs the calls can fit: every unit cost of each kind of planner among them."""
     kinds = dict.fromkeys(call.kind for call in calls)
@@ -166,7 +160,8 @@ def fit_unit_costs(calls: list[PlannerCall], exercised_only: bool = False,
     accounted = (_features(calls, fixed_columns) @ np.array([fixed[item] for item in fixed_columns])
                  if fixed_columns else np.zeros(len(calls)))
     if network_pass_s:
-        accounted = accounted + _network_seconds(calls, network_pass_s)
+        passes = LatencyModel({}, network_pass_s=network_pass_s)
+        accounted = accounted + np.array([passes.network_seconds(call.work) for call in calls])
     costs, _ = nnls(_features(calls, columns) / wall[:, None], 1.0 - accounted / wall)
     return dict(zip(columns, (float(c) for c in costs), strict=True))
 
@@ -311,7 +306,7 @@ def main(argv: list[str] | None = None) -> None:
              "dp_policy_path": None if args.dp_policy_path is None else str(args.dp_policy_path),
              "methods": methods, "episodes": args.episodes}
     if existing is None:
-        rtc = [call for _, call in calls if call.kind == "rtc"]
+        rtc = [call for _, call in calls if call.kind == RTC]
         table = time_network_passes(args.policy_path, batch_sizes(rtc)) if rtc else None
         calibration = {**calibrate(calls, table), **timed}
     else:

@@ -125,21 +125,24 @@ class LatencyModel:
     def seconds(self, counts: dict[str, int], kind: str = RTC) -> float:
         """A call's seconds: its kind's overhead and its counted work (every counted item needs a unit cost,
         every batch size of the network's passes the table)."""
-        passes = {int(item[len(work.NETWORK_PASSES_AT):]): n for item, n in counts.items()
-                  if item.startswith(work.NETWORK_PASSES_AT) and n}
-        if counts.get("network_calls") and sum(passes.values()) != counts["network_calls"]:
-            raise ValueError(f"counts: expected the network's passes by batch size ({work.NETWORK_PASSES_AT}<B>) "
-                             f"for its {counts['network_calls']} passes, got {passes} (work counted before they "
-                             f"were kept)")
         priced = {item: n for item, n in counts.items()
                   if n and item not in _TABLE_PRICED and not item.startswith(work.NETWORK_PASSES_AT)}
         uncosted = [item for item in priced if item not in self.unit_costs]
         if uncosted:
             raise ValueError(f"latency.calibration: unit_costs: expected a unit cost for every counted work "
                              f"item, got none for {uncosted} (recalibrate with cape-calibrate-latency)")
-        network = sum(n * self.pass_seconds(batch) for batch, n in passes.items())
-        return self.unit_costs[CALL_OVERHEADS[kind]] + network + sum(self.unit_costs[item] * n
-                                                                     for item, n in priced.items())
+        return self.unit_costs[CALL_OVERHEADS[kind]] + self.network_seconds(counts) + sum(
+            self.unit_costs[item] * n for item, n in priced.items())
+
+    def network_seconds(self, counts: dict[str, int]) -> float:
+        """The seconds of the network's passes among `counts`, each at its batch size's."""
+        passes = {int(item[len(work.NETWORK_PASSES_AT):]): n for item, n in counts.items()
+                  if item.startswith(work.NETWORK_PASSES_AT) and n}
+        if counts.get("network_calls") and sum(passes.values()) != counts["network_calls"]:
+            raise ValueError(f"counts: expected the network's passes by batch size ({work.NETWORK_PASSES_AT}<B>) "
+                             f"for its {counts['network_calls']} passes, got {passes} (work counted before they "
+                             f"were kept)")
+        return sum(n * self.pass_seconds(batch) for batch, n in passes.items())
 
     def pass_seconds(self, batch: int) -> float:
         """One network pass at `batch`: the table's, linear between its measured sizes and past the largest."""
@@ -147,23 +150,22 @@ class LatencyModel:
         if not table:
             raise ValueError(f"latency.calibration: {NETWORK_PASS_TABLE}: expected the network's seconds per pass "
                              f"by batch size, got none (recalibrate with cape-calibrate-latency)")
-        if batch in table:
-            return table[batch]
         sizes = sorted(table)
         if batch < sizes[0] or len(sizes) == 1:
             return table[sizes[0]] * batch / sizes[0]
-        below = max([b for b in sizes if b < batch] or sizes[:1])
-        above = min([b for b in sizes if b > batch] or sizes[-1:])
-        if above == below or batch > sizes[-1]:
-            below, above = sizes[-2], sizes[-1]
-        slope = (table[above] - table[below]) / (above - below)
-        return table[below] + slope * (batch - below)
+        if batch > sizes[-1]:
+            below, above = sizes[-2:]
+            return table[above] + (table[above] - table[below]) / (above - below) * (batch - above)
+        return float(np.interp(batch, sizes, [table[size] for size in sizes]))
+
+    def missing(self, kind: str) -> list[str]:
+        """The unit costs of `kind`'s planners this calibration lacks (for the cape rows, also the pass table)."""
+        missing = [item for item in ROW_UNIT_COSTS[kind] if item not in self.unit_costs]
+        return missing + [NETWORK_PASS_TABLE] if kind == RTC and not self.network_pass_s else missing
 
     def require(self, kind: str, row: str) -> None:
         """Refuses a calibration without every unit cost of `row`'s kind of planner."""
-        missing = [item for item in ROW_UNIT_COSTS[kind] if item not in self.unit_costs]
-        if kind == RTC and not self.network_pass_s:
-            missing.append(NETWORK_PASS_TABLE)
+        missing = self.missing(kind)
         if missing:
             raise ValueError(f"latency.calibration: unit_costs: expected every unit cost of {row} "
                              f"{list(ROW_UNIT_COSTS[kind])}, got none for {missing} (time that row with "

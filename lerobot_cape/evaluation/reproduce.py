@@ -368,7 +368,7 @@ def calibrate_latency_stage(config: dict, out: Path, jobs: list[Job], policy_pat
     extend = []
     if path.exists():
         model = LatencyModel.load(path)
-        extend = [m for m in rows if not _has_costs(model, planner_kind_of(METHODS[m]["planner"]))]
+        extend = [m for m in rows if model.missing(planner_kind_of(METHODS[m]["planner"]))]
         if not extend:
             print(f"[calibrate] reusing {path}")
             return path, False
@@ -399,12 +399,6 @@ def calibrate_latency_stage(config: dict, out: Path, jobs: list[Job], policy_pat
     log = out / ("calibrate_latency.log" if not extend else f"calibrate_latency.extend.{int(time.time())}.log")
     _run(command, log, extra_env={"CAPE_LAYOUT_SPLIT": "validation"})
     return path, True
-
-
-def _has_costs(model, kind: str) -> bool:
-    from lerobot_cape.evaluation.realtime import ROW_UNIT_COSTS
-
-    return all(item in model.unit_costs for item in ROW_UNIT_COSTS[kind])
 
 
 def figure_jobs(config: dict, seed: int) -> list[Job]:
