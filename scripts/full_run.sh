@@ -40,7 +40,8 @@ for carried in checkpoints/full_run/sweep_dp_trainings/train_dp*/; do
   fi
 done
 $cape --full --out "$runs/results_full" --train-only   # Diffusion Policy's (64, 32), the table's chunk
-$cape --config sweep_dp --out "$runs/results_sweep_dp" --dp-policy-path "$runs/results_full/dp_guidance"
+$cape --config sweep_dp --out "$runs/results_sweep_dp" --dp-policy-path "$runs/results_full/dp_guidance" \
+  $(records results_sweep_dp)
 for sweep in mpd dp ompl; do
   .venv/bin/cape-report "$runs/results_sweep_$sweep" --sweeps
 done
