@@ -198,7 +198,7 @@ class GuidedDiffusionModel(DiffusionModel):
 
 def _count_network_pass(_module, inputs, _output) -> None:
     work.count("dp_network_calls")
-    work.count("dp_network_rows", inputs[0].shape[0])
+    work.count("dp_network_waypoints", inputs[0].shape[0] * inputs[0].shape[1])  # (batch, horizon, action)
 
 
 class _GuidedScheduler:

@@ -1,7 +1,8 @@
 """cape-calibrate-latency: what a unit of planning work costs on this machine, for the `modelled` latency.
 
     cape-calibrate-latency --policy-path results/train/checkpoints/last/pretrained_model \\
-        --dp-policy-path results/dp_guidance --out latency_calibration.json
+        --dp-policy-path results/dp_guidance_h16_a8 --dp-policy-path results/dp_guidance_h32_a16 \\
+        --out latency_calibration.json
 
 Runs real-time episodes (`evaluation.realtime`, each planner call's latency its wall time) of the given
 rows on one task, one torch thread as the evaluation jobs run, and records every call's work
@@ -11,18 +12,23 @@ relative error, one call overhead per kind of planner (`realtime.CALL_OVERHEADS`
 prints how closely the fitted model reproduces the measured times: on the calls it was fitted on, on
 every other call fitted without them, and per row. The file holds the unit costs of the kinds of
 planner it timed (`realtime.ROW_UNIT_COSTS`: the cape rows, the DP rows with `--dp-policy-path`, the
-OMPL rows); a row of another kind is refused under it. It is what `"latency": {"mode": "modelled",
+OMPL rows); a row of another kind is refused under it. Each DP row is timed on the checkpoint of its own
+chunk (`methods.METHODS`: DP (16, 8), DP+Guidance (32, 16)); a pass is priced per call and per waypoint, so
+one set of unit costs prices both horizons. It is what `"latency": {"mode": "modelled",
 "calibration": "<file>"}` in cape-reproduce's config reads; the results record its content. Each
 row first runs one untimed episode (a freshly loaded policy's lazy set-up and network traces), as LeRobot's
 latency tracker leaves out warm-up.
 
-    cape-calibrate-latency --policy-path ... --dp-policy-path results/dp_guidance --methods DP,DP+Guidance \\
+    cape-calibrate-latency --policy-path ... --dp-policy-path results/dp_guidance_h16_a8 \\
+        --dp-policy-path results/dp_guidance_h32_a16 --methods DP,DP+Guidance \\
         --extend latency_calibration.json --out latency_calibration.json
 
 `--extend FILE` adds the unit costs of the kinds of planner FILE lacks (e.g. the DP rows', timed once their
 checkpoint exists), fitted with FILE's own unit costs held fixed: every latency modelled under FILE stays what
 it was, so episodes already run under it keep their meaning. FILE's content is kept as it was; the extension's
-fit is added under `extensions`.
+fit is added under `extensions`, with a speed check: the cape network's passes timed again at FILE's batch
+sizes, against FILE's table (an extension made on another machine than FILE prices its rows at that machine's
+speed, and the check says by how much the two differ).
 """
 
 from __future__ import annotations
@@ -58,11 +64,32 @@ DEFAULT_METHODS = ("CAPE", "MPD+Refine", "CAPE (paper)", "OMPL (true geometry)",
 DP_METHODS = ("DP", "DP+Guidance")  # timed when --dp-policy-path gives their checkpoint
 
 
+def dp_checkpoint_of(method: str, dp_policy_paths) -> Path:
+    """The checkpoint a DP row is timed on: the one of `dp_policy_paths` (`cape_dp_guidance` checkpoints, one per
+    chunk) trained with the row's (horizon, n_action_steps), or the only one given to a row that names none."""
+    from lerobot_cape.evaluation.reproduce import checkpoint_dp_chunk, row_dp_chunk
+
+    paths = [Path(p) for p in ([] if dp_policy_paths is None else [dp_policy_paths]
+                               if isinstance(dp_policy_paths, str | Path) else dp_policy_paths)]
+    if not paths:
+        raise ValueError(f"dp_policy_path: expected a cape_dp_guidance checkpoint to time {method!r}, got none")
+    wanted = row_dp_chunk(method)
+    if wanted is None and len(paths) == 1:
+        return paths[0]
+    chunks = {path: checkpoint_dp_chunk(path) for path in paths}
+    matching = [path for path, chunk in chunks.items() if chunk == wanted]
+    if not matching:
+        raise ValueError(f"dp_policy_path: expected a checkpoint with (horizon, n_action_steps) {wanted} for "
+                         f"{method!r}, got {[f'{p}: {c}' for p, c in chunks.items()]}")
+    return matching[0]
+
+
 def measure_calls(policy_path: str | Path, methods, task: str, episodes: int,
                   env_kwargs: dict | None = None,
-                  dp_policy_path: str | Path | None = None) -> list[tuple[str, PlannerCall]]:
+                  dp_policy_path: str | Path | list | None = None) -> list[tuple[str, PlannerCall]]:
     """(row, call) for every planner call of `episodes` real-time episodes of each row, latency = wall time;
-    the DP rows run on `dp_policy_path` (a `cape_dp_guidance` checkpoint), the rest on `policy_path`."""
+    each DP row runs on its own checkpoint among `dp_policy_path` (`dp_checkpoint_of`), the rest on
+    `policy_path`."""
     from lerobot.envs.factory import make_env, make_env_config, make_env_pre_post_processors
 
     from lerobot_cape.evaluation.methods import METHODS, method_settings
@@ -77,9 +104,7 @@ def measure_calls(policy_path: str | Path, methods, task: str, episodes: int,
     for method in methods:
         if method not in METHODS:
             raise ValueError(f"methods: expected rows of {list(METHODS)}, got {method!r}")
-        if method in DP_METHODS and dp_policy_path is None:
-            raise ValueError(f"dp_policy_path: expected a cape_dp_guidance checkpoint to time {method!r}, got none")
-        path = dp_policy_path if method in DP_METHODS else policy_path
+        path = dp_checkpoint_of(method, dp_policy_path) if method in DP_METHODS else policy_path
         policy, preprocessor, postprocessor = load_policy(path, env_cfg, method_settings(method, task))
         env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
         observer = _EpisodeObserver(policy, render=False, record_plans=False)  # the true-geometry planner's layout
@@ -238,6 +263,16 @@ def _fit(model: LatencyModel, held_out: LatencyModel, calls: list[tuple[str, Pla
             "rows": per_row, "unexercised": unexercised(planner_calls)}
 
 
+def speed_check(policy_path: str | Path, existing: dict) -> dict:
+    """The cape network's passes timed now at `existing`'s batch sizes, and their ratio to its table: how much
+    faster (< 1) or slower (> 1) this machine runs than the one `existing` was fitted on."""
+    table = {int(size): seconds for size, seconds in existing[NETWORK_PASS_TABLE].items()}
+    now = time_network_passes(policy_path, sorted(table))
+    ratios = [now[size] / table[size] for size in sorted(table) if table[size] > 0]
+    return {NETWORK_PASS_TABLE: {str(size): seconds for size, seconds in now.items()},
+            "median_ratio": float(np.median(ratios)) if ratios else None}
+
+
 def _machine() -> str:
     return f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.platform()}"
 
@@ -252,6 +287,10 @@ def report(calibration: dict) -> str:
     for extension in calibration.get("extensions", []):
         lines.append(f"extended with {sorted(extension['unit_costs'])}, the rest held fixed:")
         lines += _report_fit(extension["fit"])
+        check = extension.get("speed_check")
+        if check and check.get("median_ratio") is not None:
+            lines.append(f"speed check: the cape network's passes take {check['median_ratio']:.3f} x the "
+                         f"calibration's (median over its batch sizes; the extension's costs are this machine's)")
     return "\n".join(lines)
 
 
@@ -274,8 +313,9 @@ def _report_fit(fit: dict) -> list[str]:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy-path", type=Path, required=True, help="a cape checkpoint")
-    parser.add_argument("--dp-policy-path", type=Path, default=None,
-                        help="a cape_dp_guidance checkpoint: the DP rows are timed too (by default)")
+    parser.add_argument("--dp-policy-path", type=Path, action="append", default=None,
+                        help="a cape_dp_guidance checkpoint, once per (horizon, n_action_steps): the DP rows are "
+                             "timed too (by default), each on the one of its row's chunk")
     parser.add_argument("--methods", default=None,
                         help=f"comma-separated rows to time (default: {','.join(DEFAULT_METHODS)}, and "
                              f"{','.join(DP_METHODS)} with --dp-policy-path)")
@@ -303,7 +343,8 @@ def main(argv: list[str] | None = None) -> None:
         LatencyModel.from_calibration(existing, str(args.extend))  # refused before anything is timed
     calls = measure_calls(args.policy_path, methods, args.task, args.episodes, env_kwargs, args.dp_policy_path)
     timed = {"policy_path": str(args.policy_path), "task": args.task,
-             "dp_policy_path": None if args.dp_policy_path is None else str(args.dp_policy_path),
+             "dp_policy_path": None if args.dp_policy_path is None else
+             {m: str(dp_checkpoint_of(m, args.dp_policy_path)) for m in methods if m in DP_METHODS},
              "methods": methods, "episodes": args.episodes}
     if existing is None:
         rtc = [call for _, call in calls if call.kind == RTC]
@@ -312,6 +353,8 @@ def main(argv: list[str] | None = None) -> None:
     else:
         calibration = extend(existing, calls)
         calibration["extensions"][-1].update(timed)
+        if existing.get(NETWORK_PASS_TABLE):
+            calibration["extensions"][-1]["speed_check"] = speed_check(args.policy_path, existing)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     # Written whole, then moved into place: an interrupted write never leaves half a calibration.
     partial = args.out.with_name(args.out.name + ".partial")

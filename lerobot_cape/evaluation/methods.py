@@ -80,13 +80,22 @@ FULL_REGIME_ONLY = (*FULL_REGIME_ONLY, "moving_m", "moving_delta")
 # LeRobot's own Diffusion Policy (`lerobot-train --policy.type=diffusion`, its own checkpoint), run as policy
 # type `cape_dp_guidance`: with the collision guidance (the paper's DP+Guidance) and without it (plain DP).
 DIFFUSION_POLICY_PLANNERS: dict[str, bool] = {"lerobot_dp_guidance": True, "lerobot_dp": False}
+# Diffusion Policy's chunk: each (horizon, n_action_steps) is a training of its own, which a DP row names.
+DP_CHUNK: tuple[str, str] = ("horizon", "n_action_steps")
+DP_ROW_CHUNK: dict = {"horizon": 16, "n_action_steps": 8}
+DP_GUIDANCE_ROW_CHUNK: dict = {"horizon": 32, "n_action_steps": 16}
 
 # Table I's rows, in the paper's order (weakest first). The `cape` planner `dp_guidance` (the CAPE network
 # re-planned from noise without the goal clamp) is not the paper's DP+Guidance and is not a row: it tracked
 # MPD+Refine in every column (docs/beyond_the_paper.md).
 METHODS: dict[str, dict] = {
-    "DP": {"planner": "lerobot_dp"},
-    "DP+Guidance": {"planner": "lerobot_dp_guidance", **MOVING_OBSTACLE_INFERENCE},
+    # Each DP row on its own training's chunk (horizon, n_action_steps), the best of the DP sweep (validation,
+    # 20 episodes per task on Env1, Env3 wrist and crossing; docs/sweeps.md): DP (16, 8), tied with (32, 16) at
+    # 0.083 mean SR and the faster call; DP+Guidance (32, 16) at strength 0.2, 0.350 against 0.300 for LeRobot's
+    # default chunk (64, 32) at its best strength. Demonstrations are about 24 frames: a 64-step chunk is padding.
+    "DP": {"planner": "lerobot_dp", **DP_ROW_CHUNK},
+    "DP+Guidance": {"planner": "lerobot_dp_guidance", **MOVING_OBSTACLE_INFERENCE, **DP_GUIDANCE_ROW_CHUNK,
+                    "guidance_scale": 0.2},
     # MPD plans once, so its K is the whole of its search: best of 64 (validation, 60 episodes per K, mean SR
     # 0.383 against 0.367 for K 4 and 0.317 for 16; docs/sweeps.md), its 2.3 s call charged in real time.
     "MPD": {"planner": "mpd", **EXTENDED_INFERENCE, **MOVING_OBSTACLE_INFERENCE, "plan_candidates": 64},

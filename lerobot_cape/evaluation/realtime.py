@@ -97,7 +97,7 @@ _TABLE_PRICED = ("network_calls", "network_rows")  # counted for the reports; pr
 # Every row's: a calibration holds those of the kinds it timed, and a row runs only with all of its kind's.
 ROW_UNIT_COSTS: dict[str, tuple[str, ...]] = {
     RTC: UNIT_COSTS,
-    CHUNKED: (CALL_OVERHEADS[CHUNKED], "dp_network_calls", "dp_network_rows", *_SHARED_COST_ITEMS),
+    CHUNKED: (CALL_OVERHEADS[CHUNKED], "dp_network_calls", "dp_network_waypoints", *_SHARED_COST_ITEMS),
     WAYPOINT: (CALL_OVERHEADS[WAYPOINT], "geometry_checks", "cloud_checks", "point_distances", "ik_solves"),
 }
 ALL_UNIT_COSTS = tuple(dict.fromkeys(item for costs in ROW_UNIT_COSTS.values() for item in costs))

@@ -42,6 +42,7 @@ from tqdm import tqdm
 from lerobot_cape.evaluation.classical import CLASSICAL_PLANNERS
 from lerobot_cape.evaluation.methods import (
     DIFFUSION_POLICY_PLANNERS,
+    DP_CHUNK,
     METHODS,
     MOVING_OBSTACLE_INFERENCE,
     MOVING_TASKS,
@@ -168,7 +169,6 @@ def _study_jobs(config: dict, out: Path | None = None) -> list[Job]:
 
 SWEEP_KEYS = ("methods", "tasks", "episodes", "grid", "description", "without")
 SWEEP_PREFIX = "sweep_"  # a sweep's jobs have study "sweep_<name>"
-DP_CHUNK = ("horizon", "n_action_steps")  # set together: each pair is a Diffusion Policy training of its own
 
 
 def sweep_points(name: str, grid: dict | list[dict]) -> list[dict]:
@@ -375,20 +375,20 @@ def calibrate_latency_stage(config: dict, out: Path, jobs: list[Job], policy_pat
         print(f"[calibrate] {path} has no unit costs for {extend}: timing them, its own held fixed", flush=True)
         rows = extend
     calibration = config.get("realtime", {}).get("calibration", {})
-    if extend and dp_paths.get(None) is None and all(METHODS[m]["planner"] in DIFFUSION_POLICY_PLANNERS
-                                                     for m in rows):
+    # Each DP row is timed on its own checkpoint (its chunk's); a row without one is not in this run.
+    dp_checkpoints = {m: dp_paths.get(row_dp_chunk(m)) for m in rows
+                      if METHODS[m]["planner"] in DIFFUSION_POLICY_PLANNERS}
+    if extend and all(m in dp_checkpoints and dp_checkpoints[m] is None for m in rows):
         return path, False  # no DP checkpoint to time: the DP jobs are not in this run
     if policy_path is None and any(METHODS[m]["planner"] not in CLASSICAL_PLANNERS + tuple(DIFFUSION_POLICY_PLANNERS)
                                    for m in rows):
         raise SystemExit("[calibrate] the real-time jobs need a cape checkpoint to calibrate on, got none")
-    dp_path = dp_paths.get(None)
-    if dp_path is None:
-        rows = [m for m in rows if METHODS[m]["planner"] not in DIFFUSION_POLICY_PLANNERS]
+    rows = [m for m in rows if m not in dp_checkpoints or dp_checkpoints[m] is not None]
     command = [sys.executable, "-m", "lerobot_cape.evaluation.calibrate_latency",
                "--policy-path", str(policy_path), "--methods", ",".join(rows),
                "--task", calibration.get("task", "medium_full"), "--episodes", str(calibration.get("episodes", 3)),
                "--out", str(path)]
-    if dp_path is not None:
+    for dp_path in dict.fromkeys(p for p in dp_checkpoints.values() if p is not None):
         command += ["--dp-policy-path", str(dp_path)]
     if extend:
         command += ["--extend", str(path)]
@@ -705,8 +705,15 @@ def checkpoint_dp_chunk(path: Path) -> tuple[int, int]:
     return tuple(int(saved.get(k, _diffusion_default(k))) for k in DP_CHUNK)
 
 
+def row_dp_chunk(method: str) -> tuple[int, int] | None:
+    """The (horizon, n_action_steps) a DP row names (`methods.METHODS`), None where it names none."""
+    row = METHODS[method]
+    return (int(row["horizon"]), int(row["n_action_steps"])) if "horizon" in row else None
+
+
 def job_dp_chunk(job: Job) -> tuple[int, int] | None:
-    """The chunk a DP job's point asks for (a sweep's), None when it runs on the table's DP checkpoint."""
+    """The chunk a DP job runs on (its row's, `methods.METHODS`, or its sweep point's); None where it names none
+    (a row of a config's own): the table's DP checkpoint."""
     if "horizon" not in job.overrides:
         return None
     return int(job.overrides["horizon"]), int(job.overrides["n_action_steps"])
@@ -848,44 +855,66 @@ def _job_done(out: Path, job: Job) -> bool:
     return path.exists() and len(path.read_text().splitlines()) == len(job.episodes)
 
 
-def _guided_checkpoint(path: Path, out: Path) -> Path:
-    """`path` when it is a `cape_dp_guidance` checkpoint; a `diffusion` one gets its own under `out`."""
+def _guided_checkpoint(path: Path, out: Path, config: dict) -> Path:
+    """`path` when it is a `cape_dp_guidance` checkpoint; a `diffusion` one gets its own under `out`
+    (`dp_guidance`, another chunk than the config's training `dp_guidance_h16_a8`)."""
+    if not (path / "config.json").is_file():
+        raise SystemExit(f"--dp-policy-path: expected a checkpoint folder with a config.json, got {str(path)!r}")
     if json.loads((path / "config.json").read_text()).get("type") != "diffusion":
         return path
     from lerobot_cape.dp_guidance.checkpoint import write_guided_checkpoint
 
-    return write_guided_checkpoint(path, out / "dp_guidance")
+    chunk = checkpoint_dp_chunk(path)
+    suffix = "" if "train_dp" not in config else _dp_suffix(config, chunk)
+    return write_guided_checkpoint(path, out / f"dp_guidance{suffix}")
+
+
+def given_dp_checkpoints(paths: Path | list[Path] | None, out: Path, config: dict) -> dict:
+    """{(horizon, n_action_steps): cape_dp_guidance checkpoint} of the checkpoints given (--dp-policy-path, once
+    per chunk), with None (the table's, for a job that names no chunk) the only one given, or the one of the
+    config's training's chunk. Two of one chunk are refused: which one a row ran on would be a guess."""
+    paths = [] if paths is None else [paths] if isinstance(paths, str | Path) else list(paths)
+    given: dict = {}
+    for path in paths:
+        guided = _guided_checkpoint(Path(path), out, config)
+        chunk = checkpoint_dp_chunk(guided)
+        if chunk in given and given[chunk] != guided:
+            raise SystemExit(f"--dp-policy-path: expected one checkpoint per (horizon, n_action_steps), got "
+                             f"{given[chunk]} and {guided}, both {chunk}")
+        given[chunk] = guided
+    if len(given) == 1:
+        given[None] = next(iter(given.values()))
+    elif "train_dp" in config and trained_dp_chunk(config) in given:
+        given[None] = given[trained_dp_chunk(config)]
+    return given
 
 
 def prepare_checkpoints(config: dict, out: Path, jobs: list[Job], clock: StageClock, policy_path: Path | None = None,
-                        dp_policy_path: Path | None = None,
+                        dp_policy_path: Path | list[Path] | None = None,
                         figure: bool = False) -> tuple[Path | None, dict, list[Job]]:
     """(CAPE's checkpoint, {DP chunk: cape_dp_guidance checkpoint}, the jobs that have their checkpoint),
     training here what is not given and some job needs.
 
-    CAPE's (the cape rows and the figure) is `policy_path`, else trained from `config["train"]`. The table's
-    DP rows (chunk None) run on `dp_policy_path`, else, without `policy_path`, on the one `config["train_dp"]`
-    trains; they are left out with `policy_path` alone. A sweep's DP point runs on the checkpoint of its
-    (horizon, n_action_steps): `dp_policy_path` where that is its chunk, else `config["train_dp"]` trained
-    with that chunk (also with `policy_path`: a sweep adds trainings beside a run's checkpoints). Nothing is
-    trained, not even the data made, when no job needs it (a sweep of the OMPL rows).
+    CAPE's (the cape rows and the figure) is `policy_path`, else trained from `config["train"]`. Each DP job
+    runs on the checkpoint of its (horizon, n_action_steps) (`job_dp_chunk`: its row's, or its sweep point's):
+    the one of `dp_policy_path` (one checkpoint per chunk) with that chunk, else `config["train_dp"]` trained
+    with that chunk. The rows' DP trainings are made only without `policy_path` (with it, a row whose chunk is
+    not given is left out); a sweep's also with it (a sweep adds trainings beside a run's checkpoints).
+    Nothing is trained, not even the data made, when no job needs it (a sweep of the OMPL rows).
     """
     dp_jobs = [j for j in jobs if j.overrides.get("planner") in DIFFUSION_POLICY_PLANNERS]
     cape_jobs = [j for j in jobs if j not in dp_jobs and j.overrides.get("planner") not in CLASSICAL_PLANNERS]
-    dp_paths: dict = {}
-    if dp_policy_path is not None:
-        given = _guided_checkpoint(dp_policy_path, out)
-        dp_paths = {None: given, checkpoint_dp_chunk(given): given}
+    dp_paths = given_dp_checkpoints(dp_policy_path, out, config)
     trainable = "data" in config and "train_dp" in config
     table_chunk = trained_dp_chunk(config) if trainable else None
 
-    def training(chunk):  # the table's chunk asked for by name is the table's training
+    def training(chunk):  # the config's own chunk, asked for by name or not, is the config's training (train_dp)
         return None if chunk == table_chunk else chunk
 
     to_train: list = []
     for job in dp_jobs:
         chunk = job_dp_chunk(job)
-        if chunk in dp_paths or not trainable or (chunk is None and policy_path is not None):
+        if chunk in dp_paths or not trainable or (policy_path is not None and not job.study.startswith(SWEEP_PREFIX)):
             continue
         if training(chunk) not in to_train:
             if chunk is not None:
@@ -946,9 +975,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--full", action="store_true", help="shorthand for --config reproduce_full")
     parser.add_argument("--out", type=Path, default=Path("results"))
     parser.add_argument("--policy-path", type=Path, help="evaluate this checkpoint instead of training one")
-    parser.add_argument("--dp-policy-path", type=Path,
-                        help="with --policy-path: the DP rows' checkpoint (type diffusion or cape_dp_guidance); "
-                             "without it they are left out; a sweep's other (horizon, n_action_steps) are trained")
+    parser.add_argument("--dp-policy-path", type=Path, action="append",
+                        help="a DP checkpoint (type diffusion or cape_dp_guidance), once per (horizon, "
+                             "n_action_steps): each DP row runs on the one of its chunk; with --policy-path a row "
+                             "whose chunk is not given is left out, a sweep's other chunks are trained")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     parser.add_argument("--train-only", nargs="?", const="all", choices=("all", "cape"),
                         help="make the data and train the checkpoints the config's jobs need, then stop (e.g. the "

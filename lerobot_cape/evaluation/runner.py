@@ -39,6 +39,7 @@ from lerobot_cape.envs.panda_clutter_env import CONTROL_PERIOD
 from lerobot_cape.evaluation.classical import CLASSICAL_PLANNERS, load_classical_policy
 from lerobot_cape.evaluation.methods import (
     DIFFUSION_POLICY_PLANNERS,
+    DP_CHUNK,
     Job,
     effective_settings,
     inference_defaults,
@@ -117,6 +118,12 @@ def diffusion_policy_settings(cfg, overrides: dict) -> dict:
     if not isinstance(cfg, CapeDPGuidanceConfig):
         raise ValueError(f"policy_path: expected a cape_dp_guidance checkpoint for planner "
                          f"{overrides['planner']!r}, got type {cfg.type!r}")
+    # A row's chunk is its training's: LeRobot's U-Net is convolutional and would run another horizon silently.
+    named = {k: overrides[k] for k in DP_CHUNK if k in overrides}
+    saved = {k: getattr(cfg, k) for k in named}
+    if named != saved:
+        raise ValueError(f"policy_path: expected a Diffusion Policy checkpoint trained with {named} for planner "
+                         f"{overrides['planner']!r} (each chunk is a training of its own), got one with {saved}")
     fields = {f.name for f in dataclasses.fields(CapeDPGuidanceConfig)}
     settings = {k: v for k, v in overrides.items() if k in fields}
     return settings if DIFFUSION_POLICY_PLANNERS[overrides["planner"]] else {**settings, "guidance_scale": 0.0}

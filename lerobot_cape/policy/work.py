@@ -21,7 +21,8 @@ WORK_ITEMS: dict[str, str] = {
     # is far from linear in B on a CPU, so the latency model prices each size as measured).
     # Diffusion Policy's own network (DP, DP+Guidance: `dp_guidance`), a far larger U-Net than CAPE's.
     "dp_network_calls": "batched forward passes of Diffusion Policy's U-Net",
-    "dp_network_rows": "chunks through those passes (the sum of their batch sizes)",
+    # Per waypoint, not per chunk: a pass's cost grows with the chunk's horizon (the DP rows run different ones).
+    "dp_network_waypoints": "waypoints through those passes (batch size x horizon, summed)",
     # The OMPL rows (`evaluation.classical`).
     "geometry_checks": "OMPL validity checks against the layout's true obstacles (MuJoCo collision)",
     "cloud_checks": "OMPL validity checks against the received cloud (limits, self-collision, points)",

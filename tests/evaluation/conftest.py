@@ -33,11 +33,9 @@ def tiny_cape_checkpoint(tmp_path_factory):
     return directory
 
 
-@pytest.fixture(scope="session")
-def tiny_dp_checkpoint(tmp_path_factory):
+def _tiny_dp(directory, horizon: int, n_action_steps: int):
     """A tiny, randomly initialised `cape_dp_guidance` checkpoint (LeRobot's DiffusionPolicy with CAPE's
-    guidance: 8/16-channel U-Net, 20 DDPM steps, chunks of 4 actions), saved with its processors as the DP
-    rows load it."""
+    guidance: 8/16-channel U-Net, 20 DDPM steps) of one chunk, saved with its processors as the DP rows load it."""
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
     from lerobot.utils.constants import OBS_ENV_STATE
 
@@ -45,9 +43,8 @@ def tiny_dp_checkpoint(tmp_path_factory):
     from lerobot_cape.dp_guidance.modeling_cape_dp_guidance import CapeDPGuidancePolicy
     from lerobot_cape.dp_guidance.processor_cape_dp_guidance import make_cape_dp_guidance_pre_post_processors
 
-    directory = tmp_path_factory.mktemp("tiny_dp")
-    diffusion = DiffusionConfig(device="cpu", push_to_hub=False, horizon=16, n_action_steps=4, down_dims=(8, 16),
-                                diffusion_step_embed_dim=8, num_train_timesteps=20)
+    diffusion = DiffusionConfig(device="cpu", push_to_hub=False, horizon=horizon, n_action_steps=n_action_steps,
+                                down_dims=(8, 16), diffusion_step_embed_dim=8, num_train_timesteps=20)
     pose = PolicyFeature(type=FeatureType.STATE, shape=(POSE_DIM,))
     diffusion.input_features = {OBS_STATE: pose, OBS_ENV_STATE: PolicyFeature(type=FeatureType.ENV, shape=(POSE_DIM,))}
     diffusion.output_features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(POSE_DIM,))}
@@ -60,3 +57,18 @@ def tiny_dp_checkpoint(tmp_path_factory):
     for pipeline in make_cape_dp_guidance_pre_post_processors(config, dataset_stats=stats):
         pipeline.save_pretrained(directory)
     return directory
+
+
+@pytest.fixture(scope="session")
+def tiny_dp_checkpoint(tmp_path_factory):
+    """A tiny DP checkpoint with chunks of 16 predicted, 4 executed actions (for settings given directly)."""
+    return _tiny_dp(tmp_path_factory.mktemp("tiny_dp"), 16, 4)
+
+
+@pytest.fixture(scope="session")
+def tiny_dp_row_checkpoints(tmp_path_factory):
+    """{DP row: a tiny DP checkpoint of that row's own chunk (`methods.METHODS`)}, for the rows run by name."""
+    from lerobot_cape.evaluation.methods import METHODS
+
+    return {row: _tiny_dp(tmp_path_factory.mktemp(f"tiny_{row.replace('+', '_')}"), METHODS[row]["horizon"],
+                          METHODS[row]["n_action_steps"]) for row in ("DP", "DP+Guidance")}

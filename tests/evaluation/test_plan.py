@@ -79,7 +79,9 @@ def test_shared_inference_settings_reach_every_job_and_a_sweep_keeps_its_own_val
     }
     jobs = plan_jobs(config)
     assert all(j.settings["guidance_space"] == "metric" for j in jobs)
-    assert {j.settings["guidance_scale"] for j in jobs if j.study == "table"} == {0.05}
+    # A row naming its own strength keeps it (DP+Guidance's 0.2, its sweep's); every other row takes the run's.
+    assert {j.settings["guidance_scale"] for j in jobs if j.study == "table" and j.method != "DP+Guidance"} == {0.05}
+    assert {j.settings["guidance_scale"] for j in jobs if j.method == "DP+Guidance"} == {0.2}
     assert {j.settings["guidance_scale"] for j in jobs if j.study == "lambda"} == {0.5}
     plain = {j.name for j in plan_jobs({k: v for k, v in config.items() if k != "inference"})}
     assert not plain & {j.name for j in jobs}  # other shared settings never reuse these results

@@ -197,7 +197,7 @@ def test_the_calibration_command_writes_a_file_the_modelled_mode_reads_and_print
 
 
 def test_extending_a_calibration_fits_only_the_missing_unit_costs_and_keeps_the_rest(
-        tiny_cape_checkpoint, tiny_dp_checkpoint, tmp_path, capsys):
+        tiny_cape_checkpoint, tiny_dp_row_checkpoints, tmp_path, capsys):
     # A run first invoked without the DP rows' checkpoint: its calibration has no DP costs; adding them later
     # must leave every latency already modelled under it as it was.
     out = tmp_path / "calibration.json"
@@ -210,15 +210,16 @@ def test_extending_a_calibration_fits_only_the_missing_unit_costs_and_keeps_the_
             ["lerobot_dp_guidance"])
     capsys.readouterr()
 
-    calibrate_latency.main([*common, "--methods", "DP", "--dp-policy-path", str(tiny_dp_checkpoint),
+    calibrate_latency.main([*common, "--methods", "DP", "--dp-policy-path", str(tiny_dp_row_checkpoints["DP"]),
                             "--extend", str(out)])
-    assert "extended with ['dp_call', 'dp_network_calls', 'dp_network_rows']" in capsys.readouterr().out
+    assert "extended with ['dp_call', 'dp_network_calls', 'dp_network_waypoints']" in capsys.readouterr().out
     after = json.loads(out.read_text())
     assert {k: after["unit_costs"][k] for k in before["unit_costs"]} == before["unit_costs"]
     assert after["fit"] == before["fit"] and after["machine"] == before["machine"]
     (extension,) = after["extensions"]
-    assert set(extension["unit_costs"]) == {"dp_call", "dp_network_calls", "dp_network_rows"}
+    assert set(extension["unit_costs"]) == {"dp_call", "dp_network_calls", "dp_network_waypoints"}
     assert extension["methods"] == ["DP"] and extension["fit"]["rows"]["DP"]["calls"] >= 1
+    assert extension["speed_check"]["median_ratio"] > 0  # the cape network timed again beside the DP rows
     settings = LatencySettings.from_config({"mode": "modelled", "calibration": str(out)})
     settings.require_planners(["cape", "lerobot_dp", "lerobot_dp_guidance"])
     with pytest.raises(ValueError, match=r"--extend: expected rows whose unit costs the calibration lacks, got "
@@ -230,19 +231,19 @@ def test_extending_a_calibration_fits_only_the_missing_unit_costs_and_keeps_the_
 def test_a_fit_with_fixed_unit_costs_recovers_the_others_from_what_is_left():
     from lerobot_cape.evaluation.realtime import CHUNKED, PlannerCall
 
-    truth = {"dp_call": 4e-3, "dp_network_calls": 2e-3, "dp_network_rows": 1e-4, "cost_gradients": 5e-4,
+    truth = {"dp_call": 4e-3, "dp_network_calls": 2e-3, "dp_network_waypoints": 1e-4, "cost_gradients": 5e-4,
              "nearest_queries": 1e-5, "nearest_points": 1e-7}
     fixed = {item: truth[item] for item in ("cost_gradients", "nearest_queries", "nearest_points")}
     rng = np.random.default_rng(0)
     calls = []
     for _ in range(30):
-        work = {"dp_network_calls": int(rng.integers(5, 60)), "dp_network_rows": int(rng.integers(5, 400)),
+        work = {"dp_network_calls": int(rng.integers(5, 60)), "dp_network_waypoints": int(rng.integers(5, 400)),
                 "cost_gradients": int(rng.integers(0, 40)), "nearest_queries": int(rng.integers(0, 40)),
                 "nearest_points": int(rng.integers(0, 10000))}
         seconds = truth["dp_call"] + sum(truth[item] * n for item, n in work.items())
         calls.append(PlannerCall(0, 0, seconds, 0, work, 0, np.zeros((1, 9)), CHUNKED))
     fitted = calibrate_latency.fit_unit_costs(calls, fixed=fixed)
-    assert set(fitted) == {"dp_call", "dp_network_calls", "dp_network_rows"}
+    assert set(fitted) == {"dp_call", "dp_network_calls", "dp_network_waypoints"}
     for item, cost in fitted.items():
         assert cost == pytest.approx(truth[item], rel=1e-6)
 

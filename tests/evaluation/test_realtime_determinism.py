@@ -33,7 +33,8 @@ def _run(out: Path, config: Path, cape: Path, dp: Path) -> dict:
     return records
 
 
-def test_two_runs_of_the_real_time_study_give_identical_episodes(tmp_path, tiny_cape_checkpoint, tiny_dp_checkpoint):
+def test_two_runs_of_the_real_time_study_give_identical_episodes(tmp_path, tiny_cape_checkpoint,
+                                                                 tiny_dp_row_checkpoints):
     calibration = tmp_path / "calibration.json"
     calibration.write_text(json.dumps({"version": CALIBRATION_VERSION,
                                        "unit_costs": dict.fromkeys(ALL_UNIT_COSTS, 2e-4),
@@ -46,8 +47,9 @@ def test_two_runs_of_the_real_time_study_give_identical_episodes(tmp_path, tiny_
                      "latency": {"mode": "modelled", "calibration": str(calibration)},
                      "latency_sweep": {"periods": [2], "episodes": 2}},
     }))
-    first = _run(tmp_path / "a", config, tiny_cape_checkpoint, tiny_dp_checkpoint)
-    second = _run(tmp_path / "b", config, tiny_cape_checkpoint, tiny_dp_checkpoint)
+    dp = tiny_dp_row_checkpoints["DP+Guidance"]
+    first = _run(tmp_path / "a", config, tiny_cape_checkpoint, dp)
+    second = _run(tmp_path / "b", config, tiny_cape_checkpoint, dp)
     assert len(first) == 2 * len(ROWS) * 2  # every row at its modelled latency and at 2 periods, 2 episodes each
     assert first == second
     modelled = [r for (name, _), r in first.items() if "latency_modelled" in name]

@@ -137,7 +137,7 @@ def test_a_calibration_without_a_rows_unit_costs_is_refused_naming_them(setup, t
     cape_costs = json.loads((tmp_path / "calibration-rtc.json").read_text())["unit_costs"]
     partial.write_text(json.dumps({"version": CALIBRATION_VERSION, "unit_costs": {**cape_costs, "dp_call": 1e-3}}))
     with pytest.raises(ValueError, match=r"unit_costs: expected every unit cost .* of the chunked planners it "
-                                         r"times, got none for \['dp_network_calls', 'dp_network_rows'\]"):
+                                         r"times, got none for \['dp_network_calls', 'dp_network_waypoints'\]"):
         LatencyModel.load(partial)
     # cape-reproduce refuses it before any job runs.
     config = {"table": {"episodes": 1, "tasks": [TASK], "methods": ["CAPE", "OMPL (observed cloud)"]},
@@ -148,10 +148,11 @@ def test_a_calibration_without_a_rows_unit_costs_is_refused_naming_them(setup, t
     assert plan_jobs({**config, "table": {**config["table"], "methods": ["CAPE"]}})
 
 
-def test_the_calibration_command_fits_the_dp_and_ompl_rows_unit_costs(tiny_cape_checkpoint, tiny_dp_checkpoint,
+def test_the_calibration_command_fits_the_dp_and_ompl_rows_unit_costs(tiny_cape_checkpoint, tiny_dp_row_checkpoints,
                                                                       tmp_path, capsys):
     out = tmp_path / "calibration.json"
-    calibrate_latency.main(["--policy-path", str(tiny_cape_checkpoint), "--dp-policy-path", str(tiny_dp_checkpoint),
+    dp = tiny_dp_row_checkpoints["DP+Guidance"]
+    calibrate_latency.main(["--policy-path", str(tiny_cape_checkpoint), "--dp-policy-path", str(dp),
                             "--methods", "DP+Guidance,OMPL (true geometry)", "--task", TASK, "--episodes", "3",
                             "--max-episode-steps", "12", "--point-cloud-size", "256", "--out", str(out)])
     printed = capsys.readouterr().out

@@ -116,7 +116,7 @@ def test_a_given_calibration_missing_a_rows_unit_costs_is_refused(tmp_path):
 
 
 def test_a_run_resumed_with_the_dp_checkpoint_extends_its_calibration_with_the_dp_rows(
-        tiny_cape_checkpoint, tiny_dp_checkpoint, tmp_path, capsys):
+        tiny_cape_checkpoint, tiny_dp_row_checkpoints, tmp_path, capsys):
     # First invoked without the DP rows' checkpoint (their rows left out), the run calibrated the others and ran
     # episodes under that file; resumed with it, the DP rows' costs are added and no other cost moves.
     from lerobot_cape.evaluation.realtime import LatencySettings
@@ -136,12 +136,12 @@ def test_a_run_resumed_with_the_dp_checkpoint_extends_its_calibration_with_the_d
     assert calibrate_latency_stage(config, tmp_path, without_dp, tiny_cape_checkpoint, {None: None}) == (path, False)
     assert plan_jobs(config, tmp_path) == planned  # resumed, the run plans its DP jobs under the partial file
 
-    assert calibrate_latency_stage(config, tmp_path, jobs, tiny_cape_checkpoint, {None: tiny_dp_checkpoint}) == (
+    assert calibrate_latency_stage(config, tmp_path, jobs, tiny_cape_checkpoint, {(16, 8): tiny_dp_row_checkpoints["DP"]}) == (
         path, True)
     assert "has no unit costs for ['DP']" in capsys.readouterr().out
     extended = json.loads(path.read_text())
     assert {k: extended["unit_costs"][k] for k in first["unit_costs"]} == first["unit_costs"]
     assert extended["extensions"][0]["methods"] == ["DP"]
     LatencySettings.from_config(jobs[0].latency).require_planners(j.overrides["planner"] for j in jobs)
-    assert calibrate_latency_stage(config, tmp_path, jobs, tiny_cape_checkpoint, {None: tiny_dp_checkpoint}) == (
+    assert calibrate_latency_stage(config, tmp_path, jobs, tiny_cape_checkpoint, {(16, 8): tiny_dp_row_checkpoints["DP"]}) == (
         path, False)

@@ -8,6 +8,7 @@ import pytest
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.factory import make_env_config
 
+from lerobot_cape.evaluation.calibrate_latency import dp_checkpoint_of
 from lerobot_cape.evaluation.methods import (
     METHODS,
     MOVING_OBSTACLE_INFERENCE,
@@ -17,7 +18,14 @@ from lerobot_cape.evaluation.methods import (
     inference_defaults,
     method_settings,
 )
-from lerobot_cape.evaluation.reproduce import checkpoint_inference, plan_jobs, resolve_config
+from lerobot_cape.evaluation.reproduce import (
+    StageClock,
+    checkpoint_inference,
+    job_dp_chunk,
+    plan_jobs,
+    prepare_checkpoints,
+    resolve_config,
+)
 from lerobot_cape.evaluation.runner import ENV_TYPE, load_policy, run_job
 from lerobot_cape.policy.configuration_cape import CapeConfig
 
@@ -123,3 +131,46 @@ def test_a_rows_own_replan_period_holds_in_both_regimes_and_only_capes_moving_sc
         assert (cape["m"], cape["delta"]) == (2, 2), cell.task
         wrist = cell.task.endswith("_wrist")
         assert ("moving_m" in cape) is not wrist and ("arm_links" in cape) is not wrist, cell.task
+
+
+def test_each_dp_row_runs_its_sweeps_chunk_and_strength_on_its_own_training(main_job_config, tiny_dp_row_checkpoints,
+                                                                             tiny_dp_checkpoint, tmp_path):
+    # docs/sweeps.md, the DP sweep: DP (16, 8); DP+Guidance (32, 16) at strength 0.2, above the run's shared 0.05.
+    jobs = {j.method: j for j in plan_jobs(main_job_config) if j.study == "table" and j.task == "concept_full"}
+    assert job_dp_chunk(jobs["DP"]) == (16, 8) and job_dp_chunk(jobs["DP+Guidance"]) == (32, 16)
+    assert main_job_config["inference"]["guidance_scale"] == 0.05
+    assert jobs["DP+Guidance"].settings["guidance_scale"] == 0.2
+    for method in ("DP", "DP+Guidance"):
+        effective = _effective(tiny_dp_row_checkpoints[method], jobs[method])
+        assert (effective["horizon"], effective["n_action_steps"]) == job_dp_chunk(jobs[method])
+        assert effective["guidance_scale"] == (0.2 if method == "DP+Guidance" else 0.0)
+    # Each row takes the given checkpoint of its own chunk; a third of neither chunk runs neither row.
+    given = [tiny_dp_row_checkpoints["DP+Guidance"], tiny_dp_row_checkpoints["DP"], tiny_dp_checkpoint]
+    _, dp_paths, kept = prepare_checkpoints(main_job_config, tmp_path, list(jobs.values()), StageClock(tmp_path),
+                                            tmp_path, given)
+    assert {job.method for job in kept} == set(jobs)
+    for method in ("DP", "DP+Guidance"):
+        assert dp_paths[job_dp_chunk(jobs[method])] == tiny_dp_row_checkpoints[method]
+    # With the CAPE checkpoint alone, the DP rows are left out (not trained beside a given checkpoint).
+    _, _, kept = prepare_checkpoints(main_job_config, tmp_path, list(jobs.values()), StageClock(tmp_path), tmp_path)
+    assert not {"DP", "DP+Guidance"} & {job.method for job in kept}
+    assert not (tmp_path / "train_dp_h16_a8").exists()
+    with pytest.raises(SystemExit, match=r"--dp-policy-path: expected one checkpoint per \(horizon, n_action_steps\)"):
+        prepare_checkpoints(main_job_config, tmp_path, [], StageClock(tmp_path), tmp_path,
+                            [tiny_dp_checkpoint, _copy(tiny_dp_checkpoint, tmp_path / "copy")])
+    # A checkpoint of another chunk is refused by name, not run at a horizon it was not trained for.
+    with pytest.raises(ValueError, match=r"policy_path: expected a Diffusion Policy checkpoint trained with "
+                                         r"\{'horizon': 32, 'n_action_steps': 16\} .*got one with \{'horizon': 16, "
+                                         r"'n_action_steps': 4\}"):
+        _effective(tiny_dp_checkpoint, jobs["DP+Guidance"])
+    with pytest.raises(ValueError, match=r"dp_policy_path: expected a checkpoint with \(horizon, n_action_steps\) "
+                                         r"\(32, 16\) for 'DP\+Guidance'"):
+        dp_checkpoint_of("DP+Guidance", [tiny_dp_row_checkpoints["DP"], tiny_dp_checkpoint])
+    assert dp_checkpoint_of("DP+Guidance", given) == tiny_dp_row_checkpoints["DP+Guidance"]
+
+
+def _copy(source, target):
+    target.mkdir()
+    for path in source.iterdir():
+        (target / path.name).write_bytes(path.read_bytes())
+    return target

@@ -110,13 +110,16 @@ def test_train_only_makes_the_checkpoints_and_runs_no_episode(smoke, tmp_path, c
 
     config, out, dataset_root = smoke
     train(config, out, dataset_root)
-    train_dp(config, out, dataset_root)
+    for chunk in ((16, 8), (32, 16)):  # the DP rows' own (`methods.METHODS`), a training each
+        train_dp(config, out, dataset_root, chunk)
     path = tmp_path / "config.json"
     path.write_text(json.dumps(config))
     capsys.readouterr()
     reproduce.main(["--config", str(path), "--out", str(out), "--train-only"])
     printed = capsys.readouterr().out
-    assert "[train] reusing" in printed and "[train_dp] reusing" in printed and "--train-only" in printed
+    assert "[train] reusing" in printed and "--train-only" in printed
+    assert "[train_dp_h16_a8] reusing" in printed and "[train_dp_h32_a16] reusing" in printed
+    assert "[train_dp] reusing" not in printed  # the config's own chunk, (64, 32), is no row's
     assert not (out / "episodes").exists() and not (out / "results.json").exists()
 
 
