@@ -26,14 +26,16 @@ latency tracker leaves out warm-up.
 `--extend FILE` adds the unit costs of the kinds of planner FILE lacks (e.g. the DP rows', timed once their
 checkpoint exists), fitted with FILE's own unit costs held fixed: every latency modelled under FILE stays what
 it was, so episodes already run under it keep their meaning. FILE's content is kept as it was; the extension's
-fit is added under `extensions`, with a speed check: the cape network's passes timed again at FILE's batch
-sizes, against FILE's table (an extension made on another machine than FILE prices its rows at that machine's
-speed, and the check says by how much the two differ).
+fit is added under `extensions`. The extension's calls are timed in FILE's seconds: the cape network's passes
+are timed again at FILE's batch sizes, and every timed call is divided by the median ratio of those passes to
+FILE's table (`speed_check`), so an extension made on another machine, or under another load, than FILE prices
+its rows as FILE's machine would have (the fit's agreement is unchanged by the scale).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -290,7 +292,8 @@ def report(calibration: dict) -> str:
         check = extension.get("speed_check")
         if check and check.get("median_ratio") is not None:
             lines.append(f"speed check: the cape network's passes take {check['median_ratio']:.3f} x the "
-                         f"calibration's (median over its batch sizes; the extension's costs are this machine's)")
+                         f"calibration's (median over its batch sizes); the timed calls were divided by it, so the "
+                         f"added unit costs are in the calibration's seconds")
     return "\n".join(lines)
 
 
@@ -351,10 +354,16 @@ def main(argv: list[str] | None = None) -> None:
         table = time_network_passes(args.policy_path, batch_sizes(rtc)) if rtc else None
         calibration = {**calibrate(calls, table), **timed}
     else:
+        # In FILE's seconds: this machine's calls scaled by how fast the cape network runs here against FILE's
+        # table, timed now, in the same conditions as the calls (a file without that table is taken as is).
+        check = speed_check(args.policy_path, existing) if existing.get(NETWORK_PASS_TABLE) else None
+        if check is not None:
+            calls = [(method, dataclasses.replace(call, latency_s=call.latency_s / check["median_ratio"]))
+                     for method, call in calls]
         calibration = extend(existing, calls)
         calibration["extensions"][-1].update(timed)
-        if existing.get(NETWORK_PASS_TABLE):
-            calibration["extensions"][-1]["speed_check"] = speed_check(args.policy_path, existing)
+        if check is not None:
+            calibration["extensions"][-1]["speed_check"] = check
     args.out.parent.mkdir(parents=True, exist_ok=True)
     # Written whole, then moved into place: an interrupted write never leaves half a calibration.
     partial = args.out.with_name(args.out.name + ".partial")

@@ -228,6 +228,37 @@ def test_extending_a_calibration_fits_only_the_missing_unit_costs_and_keeps_the_
     assert json.loads(out.read_text()) == after  # a refused extension writes nothing
 
 
+def test_an_extension_timed_on_a_faster_machine_is_priced_in_the_calibrations_seconds(tiny_dp_row_checkpoints,
+                                                                                       tmp_path, monkeypatch):
+    # The file was fitted on a machine where the cape network's passes took twice what they take here: the DP
+    # calls timed here are divided by the speed check's ratio, so the added costs are the file machine's.
+    from lerobot_cape.evaluation.realtime import CHUNKED, PlannerCall
+
+    truth = {"dp_call": 4e-3, "dp_network_calls": 2e-3, "dp_network_waypoints": 1e-5}
+    rng = np.random.default_rng(1)
+    calls = []
+    for _ in range(12):
+        work = {"dp_network_calls": int(rng.integers(5, 60)), "dp_network_waypoints": int(rng.integers(50, 4000))}
+        here = (truth["dp_call"] + sum(truth[item] * n for item, n in work.items())) / 2  # twice as fast here
+        calls.append(("DP", PlannerCall(0, 0, here, 0, work, 0, np.zeros((1, 9)), CHUNKED)))
+    existing = {"version": CALIBRATION_VERSION, "unit_costs": {"call": 1e-3, "cost_gradients": 1e-4,
+                                                               "nearest_queries": 1e-5, "nearest_points": 1e-7,
+                                                               "arm_predictions": 1e-5},
+                "network_pass_s": {"1": 4e-3, "16": 2e-2}, "fit": {"in_sample": None, "held_out": None, "rows": {}}}
+    path = tmp_path / "calibration.json"
+    path.write_text(json.dumps(existing))
+    monkeypatch.setattr(calibrate_latency, "measure_calls", lambda *args, **kwargs: calls)
+    monkeypatch.setattr(calibrate_latency, "time_network_passes",
+                        lambda policy_path, sizes: {size: existing["network_pass_s"][str(size)] / 2 for size in sizes})
+    calibrate_latency.main(["--policy-path", str(tmp_path), "--methods", "DP",
+                            "--dp-policy-path", str(tiny_dp_row_checkpoints["DP"]),
+                            "--extend", str(path), "--out", str(path)])
+    (extension,) = json.loads(path.read_text())["extensions"]
+    assert extension["speed_check"]["median_ratio"] == pytest.approx(0.5)
+    for item, cost in extension["unit_costs"].items():
+        assert cost == pytest.approx(truth[item], rel=1e-6), item
+
+
 def test_a_fit_with_fixed_unit_costs_recovers_the_others_from_what_is_left():
     from lerobot_cape.evaluation.realtime import CHUNKED, PlannerCall
 
