@@ -624,8 +624,24 @@ def adopt_records(source: Path, out: Path, policy_path: Path | None) -> int:
         copied += 1
     if not (out / NETWORK_RECORD).is_file():
         shutil.copyfile(made_with_path, out / NETWORK_RECORD)
+    _adopt_invocations(source, out)
     print(f"[eval] adopted the records of {copied} jobs from {source}", flush=True)
     return copied
+
+
+def _adopt_invocations(source: Path, out: Path) -> None:
+    """The invocations that made the adopted records (`source`'s invocations.jsonl, where it has one) join this
+    run's, each once, in the order they started: the results name every commit their episodes ran from."""
+    carried = source / INVOCATIONS
+    if not carried.is_file():
+        return
+    own = out / INVOCATIONS
+    lines = [*carried.read_text().splitlines(), *(own.read_text().splitlines() if own.is_file() else [])]
+    invocations = list({json.dumps(i, sort_keys=True): i for i in map(json.loads, filter(str.strip, lines))}.values())
+    invocations.sort(key=lambda i: i.get("started_utc", ""))
+    partial = own.with_name(own.name + ".partial")  # written whole, then moved: no half-written log
+    partial.write_text("".join(json.dumps(i) + "\n" for i in invocations))
+    partial.replace(own)
 
 
 def _adopt_calibration(source: Path, out: Path) -> bool:
@@ -1020,6 +1036,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     if args.adopt_records is not None:
         adopt_records(args.adopt_records, args.out, policy_path)
+        invocations = [json.loads(line) for line in (args.out / INVOCATIONS).read_text().splitlines() if line.strip()]
     record_network(args.out, policy_path)
     stage_started = time.perf_counter()
     calibration, calibrated = calibrate_latency_stage(config, args.out, jobs, policy_path, dp_paths)

@@ -106,3 +106,21 @@ def test_real_time_records_bring_their_latency_calibration_and_refuse_a_run_with
     assert adopt_records(source, other, network) == 0
     assert not (other / "episodes").exists()
     assert "another latency calibration" in capsys.readouterr().out
+
+
+def test_adopted_records_bring_the_invocations_that_made_them_each_once_in_order(tmp_path):
+    from lerobot_cape.evaluation.reproduce import INVOCATIONS, log_invocation
+
+    network = checkpoint(tmp_path / "ckpt", 1.0)
+    source = carried_run(tmp_path, network, {"table-a": 3})
+    earlier = [{"command": "cape-reproduce --full", "commit": "770e5e7", "started_utc": "2026-12-22T12:02:58Z"},
+               {"command": "cape-reproduce --full --workers 2", "commit": "770e5e7", "started_utc": "2026-12-22T16:30:10Z"}]
+    (source / INVOCATIONS).write_text("".join(json.dumps(i) + "\n" for i in earlier))
+    out = tmp_path / "run"
+    out.mkdir()
+    log_invocation(out, "cape-reproduce --full --adopt-records carried")
+    adopt_records(source, out, network)
+    adopt_records(source, out, network)  # adopted again (a resumed run): nothing doubled
+    invocations = [json.loads(line) for line in (out / INVOCATIONS).read_text().splitlines()]
+    assert invocations[:2] == earlier and len(invocations) == 3
+    assert invocations[2]["command"] == "cape-reproduce --full --adopt-records carried"
