@@ -872,8 +872,8 @@ def _job_done(out: Path, job: Job) -> bool:
 
 
 def _guided_checkpoint(path: Path, out: Path, config: dict) -> Path:
-    """`path` when it is a `cape_dp_guidance` checkpoint; a `diffusion` one gets its own under `out`
-    (`dp_guidance`, another chunk than the config's training `dp_guidance_h16_a8`)."""
+    """`path` when it is a `cape_dp_guidance` checkpoint; a `diffusion` one gets its own under `out`:
+    `dp_guidance` for the chunk of the config's `train_dp`, `dp_guidance_h16_a8` for (16, 8), and so on."""
     if not (path / "config.json").is_file():
         raise SystemExit(f"--dp-policy-path: expected a checkpoint folder with a config.json, got {str(path)!r}")
     if json.loads((path / "config.json").read_text()).get("type") != "diffusion":
