@@ -17,6 +17,7 @@ from lerobot_cape.envs.metrics import outcome_rates
 from lerobot_cape.evaluation.methods import (
     METHODS,
     MOVING_TASKS,
+    ORACLE,
     PAPER_TABLE,
     REALTIME_CELLS,
     ROWS,
@@ -691,12 +692,83 @@ def realtime_results(records: list[dict]) -> dict:
             "speed": speed_table(records)}
 
 
+# The real-time issue's targets (issue 21) that episode records can check, each against its threshold.
+LEARNED_ROWS = ("DP", "DP+Guidance", "MPD", "MPD+Refine", "CAPE (paper)")
+TARGET_SR, TARGET_MARGIN, TARGET_LATENCY_COST, TARGET_ORACLE_SR, TARGET_TIME_RATIO = 0.90, 0.15, 0.03, 0.98, 1.3
+
+
+def realtime_targets(results: dict) -> list[dict]:
+    """Each target of the real-time study on each cell the run has, as {"target", "task", "measured", "met"}:
+    CAPE's SR at its own latency on the moving scenes (>= 0.90, and 0.15 above every other learned row and OMPL
+    (observed cloud) at theirs), its SR at its own latency within 0.03 of its SR without (every cell), CAPE with 2
+    control periods forced above MPD+Refine without latency (moving scenes), the oracle's SR (>= 0.98), and CAPE's
+    median time to goal at its own latency within 1.3 x the oracle's (moving scenes). A cell missing a row a
+    target compares is left out, not counted as met."""
+    table, sweep = results.get("realtime") or {}, results.get("latency_sweep") or {}
+
+    def summary(method, task, kind):  # kind "none" or "own"
+        return (table.get(method) or {}).get(task, {}).get(kind)
+
+    def forced(method, task, periods):
+        return (sweep.get(method) or {}).get(task, {}).get(_periods(periods))
+
+    targets = []
+
+    def add(target, task, measured, met):
+        targets.append({"target": target, "task": task, "measured": measured, "met": bool(met)})
+
+    for task in (c.task for c in REALTIME_CELLS):
+        cape_own, cape_none = summary("CAPE", task, "own"), summary("CAPE", task, "none")
+        if cape_own and cape_none:
+            gap = abs(cape_own["SR"] - cape_none["SR"])
+            add("CAPE's SR at its own latency within 0.03 of its SR without", task,
+                f"{cape_none['SR']:.2f} -> {cape_own['SR']:.2f}", gap <= TARGET_LATENCY_COST + 1e-9)
+        if task not in MOVING_TASKS:
+            continue
+        if cape_own:
+            add("CAPE's SR at its own latency >= 0.90", task, f"{cape_own['SR']:.2f}", cape_own["SR"] >= TARGET_SR)
+            others = {m: summary(m, task, "own") for m in (*LEARNED_ROWS, "OMPL (observed cloud)")}
+            others = {m: s for m, s in others.items() if s}
+            if others:
+                best = max(others, key=lambda m: others[m]["SR"])
+                margin = cape_own["SR"] - others[best]["SR"]
+                add("CAPE 0.15 above every other learned row and OMPL (observed cloud), each at its own latency",
+                    task, f"{margin:+.2f} over {best} ({others[best]['SR']:.2f})", margin >= TARGET_MARGIN - 1e-9)
+        # MPD+Refine without latency: the real-time study's, else the latency sweep's point at 0 periods.
+        cape_forced, refine = forced("CAPE", task, 2), summary("MPD+Refine", task, "none") or forced("MPD+Refine", task, 0)
+        if cape_forced and refine:
+            add("CAPE with 2 control periods forced above MPD+Refine without latency", task,
+                f"{cape_forced['SR']:.2f} against {refine['SR']:.2f}", cape_forced["SR"] > refine["SR"])
+        oracle = summary(ORACLE, task, "none")
+        if oracle:
+            add("the oracle's SR >= 0.98", task, f"{oracle['SR']:.2f}", oracle["SR"] >= TARGET_ORACLE_SR)
+        if cape_own and oracle and cape_own.get("time_to_goal_median_s") and oracle.get("time_to_goal_median_s"):
+            ratio = cape_own["time_to_goal_median_s"] / oracle["time_to_goal_median_s"]
+            add("CAPE's median time to goal within 1.3 x the oracle's", task,
+                f"{cape_own['time_to_goal_median_s']:.2f} s against {oracle['time_to_goal_median_s']:.2f} s "
+                f"({ratio:.2f} x)", ratio <= TARGET_TIME_RATIO)
+    return targets
+
+
+def realtime_targets_markdown(targets: list[dict]) -> str:
+    if not targets:
+        return ""
+    lines = ["| Target | Cell | Measured | Met |", "|---|---|---|---|"]
+    lines += [f"| {t['target']} | {_task_title(t['task'])} | {t['measured']} | {'yes' if t['met'] else 'no'} |"
+              for t in targets]
+    met = sum(t["met"] for t in targets)
+    lines += ["", f"{met} of {len(targets)} met. Checked from these episodes alone (the eval split's, each row at "
+                  f"the setting its validation sweep chose); determinism is checked by the test suite."]
+    return "\n".join(lines)
+
+
 def realtime_sections(results: dict) -> list[str]:
     """The real-time tables as Markdown lines, each section opened by a blank line, from `realtime_results`'
     output or a results.json (where a run without these studies has none)."""
     sections = [("## Real time", realtime_markdown(results.get("realtime") or {})),
                 ("## Latency sweep", latency_sweep_markdown(results.get("latency_sweep") or {})),
-                ("## SR vs obstacle speed", speed_markdown(results.get("speed") or {}))]
+                ("## SR vs obstacle speed", speed_markdown(results.get("speed") or {})),
+                ("## Real-time targets", realtime_targets_markdown(realtime_targets(results)))]
     return [line for title, body in sections if body for line in ("", title, "", body)]
 
 

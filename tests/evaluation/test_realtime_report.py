@@ -231,3 +231,23 @@ def test_a_run_without_the_realtime_studies_has_no_realtime_sections(tmp_path):
     assert not (run / "sr_vs_latency.png").exists() and not (run / "sr_vs_obstacle_speed.png").exists()
     page = report.results_document(results, "run")
     assert "Real time" not in page and "Latency sweep" not in page
+
+
+def test_the_real_time_targets_are_checked_against_their_thresholds_on_the_cells_that_have_them():
+    targets = {(t["target"].split(" ")[0] + " " + t["target"].split(" ")[-1], t["task"]): (t["measured"], t["met"])
+               for t in report.realtime_targets(report.realtime_results(RECORDS))}
+    assert targets == {
+        ("CAPE's without", "medium_full"): ("0.75 -> 0.50", False),
+        ("CAPE's without", "crossing_full"): ("1.00 -> 0.75", False),
+        ("CAPE's 0.90", "crossing_full"): ("0.75", False),
+        # MPD+Refine has no real-time job on crossing: its latency sweep's 0 periods stands in.
+        ("CAPE latency", "crossing_full"): ("0.50 against 0.50", False),
+        ("the 0.98", "crossing_full"): ("1.00", True),
+        # CAPE's successes at 3.0, 4.0, 6.0 s against the oracle's 3.0, 4.0 s.
+        ("CAPE's oracle's", "crossing_full"): ("4.00 s against 3.50 s (1.14 x)", True),
+    }
+    text = report.realtime_targets_markdown(report.realtime_targets(report.realtime_results(RECORDS)))
+    assert "| the oracle's SR >= 0.98 | Crossing (Full) | 1.00 | yes |" in text and "2 of 6 met." in text
+    # No other row ran at its own latency on crossing: the margin target is left out, not counted as met.
+    assert not any("0.15 above" in t["target"] for t in report.realtime_targets(report.realtime_results(RECORDS)))
+    assert report.realtime_targets({}) == [] and report.realtime_targets_markdown([]) == ""
