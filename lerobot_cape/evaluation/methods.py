@@ -73,9 +73,18 @@ FULL_REGIME_ONLY: tuple[str, ...] = ("arm_links", "arm_margin", *MOVING_OBSTACLE
 # refinements escalated (median 202 ms against 12 ms, `cape-benchmark-policy`), so the limited regime keeps the
 # paper's throughout (docs/beyond_the_paper.md, "Moving obstacles").
 CAPE_SCHEDULE: dict = {"m": 2, "delta": 2, "moving_m": 1, "moving_delta": 4}
+# While points move CAPE keeps each refinement as denoised: the check's escalation ladder, whose climb takes
+# several refinements' time (0.29-0.67 s against 0.085 s), stays off. Under real-time chunking one such call
+# raises the latency tracker's delay, the committed prefix of every later call, for the rest of the episode.
+# Validation (the full run's training, at its own modelled latency / with none): crossing 37 -> 42 / 46 -> 50 of
+# 60 (paired at its latency: 7 episodes only without the ladder succeeded, 2 only with it), late 22 -> 25 /
+# 29 -> 29 of 30 (docs/beyond_the_paper.md, "Moving obstacles"). A no-op where nothing moves, so it is set
+# on the moving scenes only and the static scenes' jobs keep their names (`MOVING_SCENES_ONLY`).
+CAPE_MOVING_LADDER: dict = {"moving_escalation": False}
+MOVING_SCENES_ONLY: tuple[str, ...] = (*CAPE_MOVING_LADDER,)
 # Only its switch is: its still-cloud m 2, delta 2 are the paper's, which the limited regime keeps anyway (and
 # another row's m, OMPL's below, holds in both regimes).
-FULL_REGIME_ONLY = (*FULL_REGIME_ONLY, "moving_m", "moving_delta")
+FULL_REGIME_ONLY = (*FULL_REGIME_ONLY, "moving_m", "moving_delta", *CAPE_MOVING_LADDER)
 
 # LeRobot's own Diffusion Policy (`lerobot-train --policy.type=diffusion`, its own checkpoint), run as policy
 # type `cape_dp_guidance`: with the collision guidance (the paper's DP+Guidance) and without it (plain DP).
@@ -103,7 +112,8 @@ METHODS: dict[str, dict] = {
     # 0.917 mean SR, tied with K 64 in 40 % of its time per call, against 0.900 for K 4; docs/sweeps.md).
     "MPD+Refine": {"planner": "mpd_refine", **EXTENDED_INFERENCE, **MOVING_OBSTACLE_INFERENCE, "plan_candidates": 16},
     "CAPE (paper)": {"planner": "cape", **PAPER_INFERENCE},
-    "CAPE": {"planner": "cape", **EXTENDED_INFERENCE, **MOVING_OBSTACLE_INFERENCE, **CAPE_SCHEDULE},
+    "CAPE": {"planner": "cape", **EXTENDED_INFERENCE, **MOVING_OBSTACLE_INFERENCE, **CAPE_SCHEDULE,
+             **CAPE_MOVING_LADDER},
     # Classical anchors (evaluation/classical.py): OMPL RRTConnect, no checkpoint; the first sees the
     # layout's true obstacles (an upper bound), the second only the point cloud the policies receive.
     "OMPL (true geometry)": {"planner": "ompl_true_geometry"},
@@ -148,8 +158,12 @@ def effective_settings(config: PreTrainedConfig) -> dict:
 def method_settings(method: str, task: str) -> dict:
     """A row's settings on one env task (every inference field it leaves out runs at the paper's default):
     the extended rows use the limited regime's geometry on wrist tasks, and no row the arm links or the
-    obstacles' motion there."""
+    obstacles' motion there; settings that act only while points move (`MOVING_SCENES_ONLY`, no-ops on a
+    static scene) only on the moving scenes."""
     settings = dict(ROWS[method])
+    if task not in MOVING_TASKS:
+        for key in MOVING_SCENES_ONLY:
+            settings.pop(key, None)
     if task.endswith("_wrist"):
         if settings.get("collision_geometry") == EXTENDED_INFERENCE["collision_geometry"]:
             settings.update(LIMITED_REGIME_INFERENCE)

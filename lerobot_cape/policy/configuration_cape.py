@@ -181,6 +181,10 @@ class CapeConfig(PreTrainedConfig):
     # from more noise, only while something moves, and plan as cheaply as the static scenes allow otherwise.
     moving_m: int | None = None
     moving_delta: int | None = None
+    # Whether the check's escalation ladder runs while the cloud shows moving points. False keeps the plan as
+    # denoised: a climb takes several refinements' time, and under real-time chunking one slow call raises the
+    # latency tracker's delay, so the committed prefix, for the rest of the episode (docs/configuration.md).
+    moving_escalation: bool = True
 
     # --- Execution: how the network runs ---
     # At inference the U-Net runs as a TorchScript trace (`unet.TracedUNet`): the same outputs bit for bit,
@@ -342,6 +346,11 @@ class CapeConfig(PreTrainedConfig):
             if self.obstacle_motion == "none":
                 raise ValueError(f"{name}: expected null with obstacle_motion 'none' (the cloud's estimated motion "
                                  f"is what switches to it), got {value!r}")
+        if not isinstance(self.moving_escalation, bool):
+            raise ValueError(f"moving_escalation: expected true or false, got {self.moving_escalation!r}")
+        if not self.moving_escalation and self.obstacle_motion == "none":
+            raise ValueError("moving_escalation: expected true with obstacle_motion 'none' (the cloud's estimated "
+                             "motion is what switches it off), got False")
 
     def validate_features(self) -> None:
         expected = {OBS_STATE: self.input_features, OBS_GOAL: self.input_features, ACTION: self.output_features}

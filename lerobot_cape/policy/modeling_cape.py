@@ -128,6 +128,7 @@ class CapePolicy(PreTrainedPolicy):
             delta=self.config.delta,
             moving_m=self.config.moving_m,
             moving_delta=self.config.moving_delta,
+            moving_escalation=self.config.moving_escalation,
             prior_resampling=self.config.prior_resampling,
             plan_candidates=self.config.plan_candidates,
             check=check,
@@ -384,11 +385,12 @@ def _guidance_convention(c: CapeConfig) -> str:
 
 
 def _moving_schedule(c: CapeConfig) -> str:
+    ladder = "" if c.moving_escalation else ", no escalation"
     if c.moving_m is None and c.moving_delta is None:
-        return "as above"
+        return "as above" + ladder
     m = c.m if c.moving_m is None else c.moving_m
     delta = c.delta if c.moving_delta is None else c.moving_delta
-    return f"m {m}, delta {delta}"
+    return f"m {m}, delta {delta}{ladder}"
 
 
 def _check_summary(c: CapeConfig) -> str:

@@ -414,6 +414,8 @@ class RecedingHorizonPlanner:
         moving_m / moving_delta: m and delta while the cloud shows moving points (`PointCloud.motion`; None:
             `m`, `delta`); `schedule` picks them at every call. moving_m is every re-planning planner's
             period, moving_delta CAPE's noise level.
+        moving_escalation: whether the ladder runs while the cloud shows moving points (False: the plan is
+            kept as denoised, and the call records 0 rungs).
     """
 
     method: str
@@ -433,6 +435,7 @@ class RecedingHorizonPlanner:
     refinement_rungs: list[int] = field(default_factory=list)
     moving_m: int | None = None
     moving_delta: int | None = None
+    moving_escalation: bool = True
     # The m of the last observation's schedule: how many waypoints of the current plan run before the next call.
     current_m: int | None = None
 
@@ -549,6 +552,9 @@ class RecedingHorizonPlanner:
     ) -> Tensor:
         """The ladder climbed where the check fires; `executed`: waypoints of `tau_prior` executed (None: m)."""
         if self.ladder is None:
+            return tau
+        if point_cloud.motion is not None and not self.moving_escalation:
+            rungs.append(0)
             return tau
         tau, climbed = self.ladder.climb(
             tau, self.denoiser, context, point_cloud, tau_prior, self.m if executed is None else executed,

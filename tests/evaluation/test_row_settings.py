@@ -12,6 +12,7 @@ from lerobot_cape.evaluation.calibrate_latency import dp_checkpoint_of
 from lerobot_cape.evaluation.methods import (
     METHODS,
     MOVING_OBSTACLE_INFERENCE,
+    MOVING_TASKS,
     PAPER_INFERENCE,
     TABLE_CELLS,
     effective_settings,
@@ -131,6 +132,16 @@ def test_a_rows_own_replan_period_holds_in_both_regimes_and_only_capes_moving_sc
         assert (cape["m"], cape["delta"]) == (2, 2), cell.task
         wrist = cell.task.endswith("_wrist")
         assert ("moving_m" in cape) is not wrist and ("arm_links" in cape) is not wrist, cell.task
+        assert "moving_escalation" not in cape, cell.task  # a no-op where nothing moves: names kept
+
+
+def test_cape_keeps_its_plans_without_the_ladder_while_points_move_on_the_full_moving_scenes_only():
+    for task in MOVING_TASKS:
+        cape = method_settings("CAPE", task)
+        assert cape.get("moving_escalation", True) is task.endswith("_wrist"), task  # no motion read there
+        for method in METHODS:
+            if method != "CAPE":
+                assert "moving_escalation" not in method_settings(method, task), (method, task)
 
 
 def test_each_dp_row_runs_its_sweeps_chunk_and_strength_on_its_own_training(main_job_config, tiny_dp_row_checkpoints,

@@ -80,8 +80,33 @@ def test_under_rtc_the_call_period_and_noise_level_follow_the_cloud(make_policy,
     assert passes == [(T, 2), (4, 1), (2, 2)]
 
 
+def test_without_moving_escalation_the_ladder_stays_off_while_points_move_and_climbs_otherwise(
+        make_policy, tiny_dataset_stats):
+    # A check that fires on every plan (any point within 0.9 m of the hand), so the ladder climbs whenever
+    # it runs: one rung, a fresh plan of escalation_candidates from noise.
+    firing = {**MOVING_SCHEDULE, "prior_check": True, "prior_check_margin": 0.9, "escalation_deltas": (),
+              "escalation_candidates": 1}
+    still = task_in_workspace(tiny_dataset_stats)
+    observations = [still] * 3 + [_slid(still, 0.01 * k) for k in (1, 2)] + [_slid(still, 0.02)] * 3
+    passes, rungs = {}, {}
+    for escalation in (True, False):
+        policy = make_policy(**firing, moving_escalation=escalation)
+        preprocessor, _ = make_cape_pre_post_processors(policy.config, dataset_stats=tiny_dataset_stats)
+        passes[escalation] = [n for planned, n in _calls(policy, observations, preprocessor) if planned]
+        rungs[escalation] = list(policy.refinement_rungs)
+    T = policy.config.num_diffusion_steps
+    # Refinements: still (delta 2), two while points move (delta 4), still again (delta 2).
+    assert passes[True] == [2 * T, 2 + T, 4 + T, 4 + T, 2 + T]
+    assert rungs[True] == [1, 1, 1, 1]
+    assert passes[False] == [2 * T, 2 + T, 4, 4, 2 + T]
+    assert rungs[False] == [1, 0, 0, 1]
+
+
 @pytest.mark.parametrize(("settings", "expected"), [
     ({"moving_m": 1}, "moving_m: expected null with obstacle_motion 'none'"),
+    ({"moving_escalation": False}, "moving_escalation: expected true with obstacle_motion 'none'"),
+    ({"obstacle_motion": "point_identity", "moving_escalation": "no"},
+     "moving_escalation: expected true or false, got 'no'"),
     ({"obstacle_motion": "point_identity", "moving_m": 0}, r"moving_m: expected null or an integer in 1\.\.30, got 0"),
     ({"obstacle_motion": "point_identity", "moving_delta": 26},
      r"moving_delta: expected null or an integer in 1\.\.25, got 26"),
