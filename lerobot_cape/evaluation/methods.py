@@ -77,8 +77,8 @@ CAPE_SCHEDULE: dict = {"m": 2, "delta": 2, "moving_m": 1, "moving_delta": 4}
 # several refinements' time (0.29-0.67 s against 0.085 s), stays off. Under real-time chunking one such call
 # raises the latency tracker's delay, the committed prefix of every later call, for the rest of the episode.
 # Validation (the full run's training, at its own modelled latency / with none): crossing 37 -> 42 / 46 -> 50 of
-# 60 (paired at its latency: 7 episodes only without the ladder succeeded, 2 only with it), late 22 -> 25 /
-# 29 -> 29 of 30 (docs/beyond_the_paper.md, "Moving obstacles"). A no-op where nothing moves, so it is set
+# 60 (paired at its latency: 7 episodes only without the ladder succeeded, 2 only with it), late 74 -> 82 /
+# 92 -> 90 of 100 (docs/beyond_the_paper.md, "Moving obstacles"). A no-op where nothing moves, so it is set
 # on the moving scenes only and the static scenes' jobs keep their names (`MOVING_SCENES_ONLY`).
 CAPE_MOVING_LADDER: dict = {"moving_escalation": False}
 MOVING_SCENES_ONLY: tuple[str, ...] = (*CAPE_MOVING_LADDER,)
