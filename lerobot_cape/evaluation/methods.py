@@ -82,6 +82,17 @@ CAPE_SCHEDULE: dict = {"m": 2, "delta": 2, "moving_m": 1, "moving_delta": 4}
 # on the moving scenes only and the static scenes' jobs keep their names (`MOVING_SCENES_ONLY`).
 CAPE_MOVING_LADDER: dict = {"moving_escalation": False}
 MOVING_SCENES_ONLY: tuple[str, ...] = (*CAPE_MOVING_LADDER,)
+# Under real-time chunking and a wrist camera's cloud CAPE keeps every re-plan as denoised (its first plan keeps the
+# ladder): there newly seen points make the check fire often (at its own modelled latency a call slower than
+# 0.15 s came in 17-53 % of the episodes), and one climb sets the latency tracker's delay, the committed prefix,
+# for the rest of the episode. Validation at its own modelled latency (the full run's training, 100 episodes per
+# cell, paired): Env3 wrist 83 -> 86, crossing wrist 37 -> 42, late wrist 35 -> 51 (27 episodes only without it
+# succeeded, 3 only with it). With the full cloud it changed nothing on Env3, Env4 and crossing (30 episodes) and
+# cost late 82 -> 79 (3 and 0), so the full regime keeps the ladder (docs/beyond_the_paper.md, "No escalation
+# under real-time chunking"). It acts only in `predict_action_chunk`, so the jobs without latency leave it out
+# and keep their names (`LATENCY_ONLY`).
+CAPE_RTC_LADDER: dict = {"rtc_escalation": False}
+LATENCY_ONLY: tuple[str, ...] = (*CAPE_RTC_LADDER,)
 # Only its switch is: its still-cloud m 2, delta 2 are the paper's, which the limited regime keeps anyway (and
 # another row's m, OMPL's below, holds in both regimes).
 FULL_REGIME_ONLY = (*FULL_REGIME_ONLY, "moving_m", "moving_delta", *CAPE_MOVING_LADDER)
@@ -129,6 +140,8 @@ METHODS: dict[str, dict] = {
 ORACLE = "OMPL oracle"
 REALTIME_ANCHORS: dict[str, dict] = {ORACLE: {"planner": "ompl_oracle"}}
 ROWS: dict[str, dict] = {**METHODS, **REALTIME_ANCHORS}  # every row any study may name
+# What a row adds under the wrist camera (the limited regime) of its own, beyond `LIMITED_REGIME_INFERENCE`.
+LIMITED_REGIME_ROW_SETTINGS: dict[str, dict] = {"CAPE": CAPE_RTC_LADDER}
 
 
 def inference_fields(config_class: type[PreTrainedConfig]) -> tuple[str, ...]:
@@ -155,11 +168,12 @@ def effective_settings(config: PreTrainedConfig) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in settings.items()}
 
 
-def method_settings(method: str, task: str) -> dict:
+def method_settings(method: str, task: str, under_latency: bool = False) -> dict:
     """A row's settings on one env task (every inference field it leaves out runs at the paper's default):
     the extended rows use the limited regime's geometry on wrist tasks, and no row the arm links or the
-    obstacles' motion there; settings that act only while points move (`MOVING_SCENES_ONLY`, no-ops on a
-    static scene) only on the moving scenes."""
+    obstacles' motion there, and a row's own `LIMITED_REGIME_ROW_SETTINGS`; settings that act only while points move (`MOVING_SCENES_ONLY`, no-ops on a
+    static scene) only on the moving scenes, and those that act only under real-time chunking
+    (`LATENCY_ONLY`) only `under_latency` (a job that charges planning time)."""
     settings = dict(ROWS[method])
     if task not in MOVING_TASKS:
         for key in MOVING_SCENES_ONLY:
@@ -167,7 +181,11 @@ def method_settings(method: str, task: str) -> dict:
     if task.endswith("_wrist"):
         if settings.get("collision_geometry") == EXTENDED_INFERENCE["collision_geometry"]:
             settings.update(LIMITED_REGIME_INFERENCE)
+        settings.update(LIMITED_REGIME_ROW_SETTINGS.get(method, {}))
         for key in FULL_REGIME_ONLY:
+            settings.pop(key, None)
+    if not under_latency:
+        for key in LATENCY_ONLY:
             settings.pop(key, None)
     return settings
 

@@ -322,7 +322,8 @@ def _realtime_jobs(config: dict, out: Path | None) -> list[Job]:
             jobs.append(Job(method, task, episodes, settings, "table" if shared else "realtime",
                             videos=video if method == ORACLE else 0))
             if method != ORACLE:
-                jobs.append(Job(method, task, episodes, settings, "realtime", videos=video, latency=latency))
+                jobs.append(Job(method, task, episodes, method_settings(method, task, under_latency=True), "realtime",
+                                videos=video, latency=latency))
     sweep = realtime.get("latency_sweep")
     if sweep:
         periods = sweep.get("periods", [0, 1, 2, 4, 8])
@@ -338,7 +339,7 @@ def _realtime_jobs(config: dict, out: Path | None) -> list[Job]:
             for method in sweep_methods:
                 for p in periods:
                     jobs.append(Job(method, task, sweep_episodes,
-                                    method_settings(method, task), "latency_sweep",
+                                    method_settings(method, task, under_latency=True), "latency_sweep",
                                     latency={"mode": "fixed", "periods": p}))
     return jobs
 

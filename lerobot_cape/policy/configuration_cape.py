@@ -185,6 +185,11 @@ class CapeConfig(PreTrainedConfig):
     # denoised: a climb takes several refinements' time, and under real-time chunking one slow call raises the
     # latency tracker's delay, so the committed prefix, for the rest of the episode (docs/configuration.md).
     moving_escalation: bool = True
+    # Whether the ladder runs at a re-plan under real-time chunking (`predict_action_chunk` after a first plan).
+    # False keeps each re-plan as denoised: LeRobot's latency tracker takes the slowest call so far as every
+    # later call's delay, so one climb lengthens the committed prefix of every call after it. The first plan,
+    # which nothing is committed to yet, keeps it; `select_action` (the simulation pausing) is not affected.
+    rtc_escalation: bool = True
 
     # --- Execution: how the network runs ---
     # At inference the U-Net runs as a TorchScript trace (`unet.TracedUNet`): the same outputs bit for bit,
@@ -348,6 +353,8 @@ class CapeConfig(PreTrainedConfig):
                                  f"is what switches to it), got {value!r}")
         if not isinstance(self.moving_escalation, bool):
             raise ValueError(f"moving_escalation: expected true or false, got {self.moving_escalation!r}")
+        if not isinstance(self.rtc_escalation, bool):
+            raise ValueError(f"rtc_escalation: expected true or false, got {self.rtc_escalation!r}")
         if not self.moving_escalation and self.obstacle_motion == "none":
             raise ValueError("moving_escalation: expected true with obstacle_motion 'none' (the cloud's estimated "
                              "motion is what switches it off), got False")

@@ -129,6 +129,7 @@ class CapePolicy(PreTrainedPolicy):
             moving_m=self.config.moving_m,
             moving_delta=self.config.moving_delta,
             moving_escalation=self.config.moving_escalation,
+            rtc_escalation=self.config.rtc_escalation,
             prior_resampling=self.config.prior_resampling,
             plan_candidates=self.config.plan_candidates,
             check=check,
@@ -400,7 +401,8 @@ def _check_summary(c: CapeConfig) -> str:
     rungs += ["fresh plans from noise"] if c.escalation_fresh else []
     return (f"next {c.prior_check_waypoints} segments, {c.prior_check_points_per_segment} samples each, margin "
             f"{c.prior_check_margin} m; escalation: {', then '.join(rungs) or 'none'}, "
-            f"{c.escalation_candidates} candidates per rung")
+            f"{c.escalation_candidates} candidates per rung"
+            + ("" if c.rtc_escalation else "; under real-time chunking, the first plan only"))
 
 
 def _require_inference_delay(inference_delay, horizon: int) -> int:

@@ -416,6 +416,8 @@ class RecedingHorizonPlanner:
             period, moving_delta CAPE's noise level.
         moving_escalation: whether the ladder runs while the cloud shows moving points (False: the plan is
             kept as denoised, and the call records 0 rungs).
+        rtc_escalation: whether the ladder runs at a re-plan under real-time chunking (`next_chunk` after the
+            first plan; False: kept as denoised, 0 rungs), where one slow call sets every later call's delay.
     """
 
     method: str
@@ -436,6 +438,7 @@ class RecedingHorizonPlanner:
     moving_m: int | None = None
     moving_delta: int | None = None
     moving_escalation: bool = True
+    rtc_escalation: bool = True
     # The m of the last observation's schedule: how many waypoints of the current plan run before the next call.
     current_m: int | None = None
 
@@ -485,7 +488,8 @@ class RecedingHorizonPlanner:
             prefix = CommittedPrefix(prefix.waypoints)  # a plan from noise has no prior to re-noise
             tau = self._from_noise(context, point_cloud, prefix)
         rungs = self.first_plan_rungs if first else self.refinement_rungs
-        tau = self._escalated(tau, rungs, context, point_cloud, tau_prior=None, executed=m, prefix=prefix)
+        tau = self._escalated(tau, rungs, context, point_cloud, tau_prior=None, executed=m, prefix=prefix,
+                              escalate=first or self.rtc_escalation)
         (self.first_plan_wall_times if first else self.refinement_wall_times).append(time.perf_counter() - begin)
         self.tau_0, self.next_waypoint = tau, 1
         return tau
@@ -549,11 +553,13 @@ class RecedingHorizonPlanner:
         tau_prior: Tensor | None,
         executed: int | None = None,
         prefix: CommittedPrefix | None = None,
+        escalate: bool = True,
     ) -> Tensor:
-        """The ladder climbed where the check fires; `executed`: waypoints of `tau_prior` executed (None: m)."""
+        """The ladder climbed where the check fires; `executed`: waypoints of `tau_prior` executed (None: m).
+        `escalate` False, or moving points without `moving_escalation`: kept as denoised (0 rungs)."""
         if self.ladder is None:
             return tau
-        if point_cloud.motion is not None and not self.moving_escalation:
+        if not escalate or (point_cloud.motion is not None and not self.moving_escalation):
             rungs.append(0)
             return tau
         tau, climbed = self.ladder.climb(

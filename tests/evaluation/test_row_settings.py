@@ -14,6 +14,7 @@ from lerobot_cape.evaluation.methods import (
     MOVING_OBSTACLE_INFERENCE,
     MOVING_TASKS,
     PAPER_INFERENCE,
+    REALTIME_CELLS,
     TABLE_CELLS,
     effective_settings,
     inference_defaults,
@@ -142,6 +143,21 @@ def test_cape_keeps_its_plans_without_the_ladder_while_points_move_on_the_full_m
         for method in METHODS:
             if method != "CAPE":
                 assert "moving_escalation" not in method_settings(method, task), (method, task)
+
+
+def test_under_the_wrist_camera_cape_keeps_its_replans_without_the_ladder_only_in_jobs_that_charge_latency(
+        main_job_config):
+    full = json.loads(resolve_config("reproduce_full").read_text())
+    jobs = plan_jobs(full)
+    for job in jobs:
+        expected = job.method == "CAPE" and bool(job.latency) and job.task.endswith("_wrist")
+        assert (job.settings.get("rtc_escalation", True) is False) is expected, job.name
+    # Every job that charges no latency keeps the name it had before the switch: it is not in the settings.
+    assert not any("rtc_escalation" in j.name for j in jobs if not j.latency)
+    assert {j.task for j in jobs if j.settings.get("rtc_escalation") is False} == {
+        c.task for c in REALTIME_CELLS if c.task.endswith("_wrist")}
+    # The checkpoint carries the full regime's row, which keeps the ladder.
+    assert "rtc_escalation" not in checkpoint_inference(main_job_config)
 
 
 def test_each_dp_row_runs_its_sweeps_chunk_and_strength_on_its_own_training(main_job_config, tiny_dp_row_checkpoints,

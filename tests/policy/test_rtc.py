@@ -13,6 +13,8 @@ from lerobot.rollout.inference.rtc import _normalize_prev_actions_length, suppor
 
 from lerobot_cape.constants import ACTION, OBS_GOAL, OBS_STATE
 from lerobot_cape.envs.panda_clutter_env import CONTROL_PERIOD, PandaClutterEnv
+from lerobot_cape.policy import work
+from lerobot_cape.policy.configuration_cape import CapeConfig
 from lerobot_cape.policy.diffusion import TaskContext
 from lerobot_cape.policy.modeling_cape import CapePolicy
 from lerobot_cape.policy.planning import executed_before
@@ -125,6 +127,42 @@ def test_chunks_apply_best_of_k_and_the_prior_check_as_select_action_does(make_p
     _chunk(policy, observation, 2, first[0, 1:11].clone())
     assert len(policy.refinement_rungs) == len(policy.refinement_wall_times) == 1
     assert 0 <= policy.refinement_rungs[0] <= len(policy._planner.ladder.levels)
+
+
+@pytest.mark.parametrize("rtc_escalation", [True, False])
+def test_without_rtc_escalation_only_the_first_chunk_climbs_the_ladder_and_select_action_still_does(
+        make_policy, tiny_dataset_stats, rtc_escalation):
+    # A check that fires on every plan (any point within 0.9 m of the hand): the ladder climbs whenever it
+    # runs, one rung of a fresh plan from noise (T passes).
+    firing = {"planner": "cape", "prior_check": True, "prior_check_margin": 0.9, "escalation_deltas": (),
+              "escalation_candidates": 1, "rtc_escalation": rtc_escalation}
+    policy = make_policy(**firing)
+    T, delta = policy.config.num_diffusion_steps, policy.config.delta
+    observation = task_in_workspace(tiny_dataset_stats)
+    passes = []
+    with torch.inference_mode():
+        chunk = None
+        for _ in range(3):
+            before = work.snapshot()
+            chunk = _chunk(policy, observation, 1, None if chunk is None else chunk[0, 2:12].clone())
+            passes.append(work.since(before).get("network_calls", 0))
+    assert policy.first_plan_rungs == [1]
+    if rtc_escalation:
+        assert (passes, policy.refinement_rungs) == ([2 * T, delta + T, delta + T], [1, 1])
+    else:
+        assert (passes, policy.refinement_rungs) == ([2 * T, delta, delta], [0, 0])
+    # The simulation that pauses while the planner thinks keeps the ladder either way.
+    paused = make_policy(**firing)
+    preprocessor, _ = make_cape_pre_post_processors(paused.config, dataset_stats=tiny_dataset_stats)
+    with torch.inference_mode():
+        for _ in range(2 * paused.config.m + 1):
+            paused.select_action(preprocessor(dict(observation)))
+    assert paused.refinement_rungs == [1, 1]
+
+
+def test_a_bad_rtc_escalation_is_refused_by_name():
+    with pytest.raises(ValueError, match="rtc_escalation: expected true or false, got 'no'"):
+        CapeConfig(rtc_escalation="no")
 
 
 def test_an_mpd_refine_replan_with_a_committed_prefix_runs_T_passes(make_policy, tiny_dataset_stats):
