@@ -175,6 +175,10 @@ class CapeConfig(PreTrainedConfig):
     obstacle_motion: str = "none"
     # Seconds the moving points are extrapolated at most (linearly: an obstacle that turns is not predicted).
     motion_horizon_s: float = 1.0
+    # Metres of clearance the moving points get beyond the static ones' (`safety_margin`, and the arm links'
+    # `arm_margin`): an arm slowed by its limits reaches a waypoint later than planned, where a moving obstacle
+    # is no longer where the extrapolation put it. 0: the same clearance for every point.
+    moving_margin: float = 0.0
     # Seconds between successive observations, one waypoint each: the benchmark env's 10 Hz.
     control_period_s: float = 0.1
     # m and delta while the cloud shows moving points (None: `m`, `delta` throughout): re-plan more often,
@@ -254,7 +258,7 @@ class CapeConfig(PreTrainedConfig):
             raise ValueError(f"arm_links: expected true or false, got {self.arm_links!r}")
         if not self.arm_margin >= 0:
             raise ValueError(f"arm_margin: expected a margin >= 0 m, got {self.arm_margin!r}")
-        validate_motion_settings(self.obstacle_motion, self.motion_horizon_s, self.control_period_s)
+        validate_motion_settings(self.obstacle_motion, self.motion_horizon_s, self.control_period_s, self.moving_margin)
         self._validate_moving_schedule()
         for name in ("plan_candidates", "escalation_candidates", "prior_check_waypoints",
                      "prior_check_points_per_segment"):

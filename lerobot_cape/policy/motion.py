@@ -25,13 +25,19 @@ from torch import Tensor
 OBSTACLE_MOTIONS = ("none", "point_identity", "point_identity_keep_now")
 
 
-def validate_motion_settings(obstacle_motion: str, motion_horizon_s: float, control_period_s: float) -> None:
+def validate_motion_settings(obstacle_motion: str, motion_horizon_s: float, control_period_s: float,
+                             moving_margin: float = 0.0) -> None:
     """The moving-obstacle fields of a policy config (`CapeConfig`, `CapeDPGuidanceConfig`), refused by name."""
     if obstacle_motion not in OBSTACLE_MOTIONS:
         raise ValueError(f"obstacle_motion: expected one of {OBSTACLE_MOTIONS}, got {obstacle_motion!r}")
     for name, value in (("motion_horizon_s", motion_horizon_s), ("control_period_s", control_period_s)):
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < float("inf"):
             raise ValueError(f"{name}: expected a finite number of seconds > 0, got {value!r}")
+    if isinstance(moving_margin, bool) or not isinstance(moving_margin, (int, float)) or not 0 <= moving_margin < 1:
+        raise ValueError(f"moving_margin: expected metres in [0, 1), got {moving_margin!r}")
+    if moving_margin and obstacle_motion == "none":
+        raise ValueError(f"moving_margin: expected 0 with obstacle_motion 'none' (only points the cloud shows moving "
+                         f"get it), got {moving_margin!r}")
 
 
 class PointIdentityMotion:
@@ -80,11 +86,12 @@ class ObstacleMotion:
     period_s: float  # seconds per waypoint (the control period)
     horizon_s: float  # extrapolation stops here
     keep_now: bool = False  # the moving points also where they are now, at every waypoint
+    margin: float = 0.0  # m of clearance the moving points get beyond the static ones' (`moving_margin`)
 
     def repeated(self, k: int) -> ObstacleMotion:
         return ObstacleMotion(self.moving.repeat_interleave(k, dim=0),
                               self.velocities.repeat_interleave(k, dim=0), self.period_s, self.horizon_s,
-                              self.keep_now)
+                              self.keep_now, self.margin)
 
     def periods_ahead(self) -> int:
         """The last whole period whose time the extrapolation still distinguishes (later ones stop there)."""
@@ -102,7 +109,8 @@ def moving_points(config, mask: Tensor, velocities: Tensor) -> ObstacleMotion | 
     if not bool(moving.any()):
         return None
     return ObstacleMotion(moving, velocities, config.control_period_s, config.motion_horizon_s,
-                          keep_now=config.obstacle_motion == "point_identity_keep_now")
+                          keep_now=config.obstacle_motion == "point_identity_keep_now",
+                          margin=getattr(config, "moving_margin", 0.0))
 
 
 # Metres per second of the time coordinate of a space-time cloud: one period (0.1 s) apart is 100 m, so a

@@ -1,6 +1,8 @@
 """Time-indexed guidance (`obstacle_motion`): point velocities from successive clouds, and each waypoint
 checked against where the moving points will be when the arm gets there."""
 
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -9,7 +11,7 @@ from lerobot_cape.envs.panda_clutter_env import PandaClutterEnv
 from lerobot_cape.policy.collision_cost import SphereCollisionCost, nearest_obstacle_distance, waypoint_steps
 from lerobot_cape.policy.configuration_cape import CapeConfig
 from lerobot_cape.policy.diffusion import PointCloud
-from lerobot_cape.policy.motion import ObstacleMotion, PointIdentityMotion
+from lerobot_cape.policy.motion import ObstacleMotion, PointIdentityMotion, moving_points
 from lerobot_cape.policy.planning import repeat_cloud
 from lerobot_cape.policy.processor_cape import make_cape_pre_post_processors
 
@@ -18,12 +20,12 @@ from .helpers import task_in_workspace
 PERIOD = 0.1
 
 
-def _moving_cloud(points, velocities, horizon_s=1.0, mask=None) -> PointCloud:
+def _moving_cloud(points, velocities, horizon_s=1.0, mask=None, margin=0.0) -> PointCloud:
     points = torch.as_tensor(points, dtype=torch.float32)
     velocities = torch.as_tensor(velocities, dtype=torch.float32)
     mask = torch.ones(points.shape[:2], dtype=torch.bool) if mask is None else torch.as_tensor(mask)
     moving = mask & velocities.ne(0).any(dim=-1)
-    return PointCloud(points, mask, motion=ObstacleMotion(moving, velocities, PERIOD, horizon_s))
+    return PointCloud(points, mask, motion=ObstacleMotion(moving, velocities, PERIOD, horizon_s, margin=margin))
 
 
 def test_point_identity_motion_reads_each_rows_velocity_and_leaves_static_and_padding_rows_still():
@@ -85,6 +87,29 @@ def test_guidance_pushes_a_waypoint_off_where_an_obstacle_will_be_not_where_it_i
     assert cost(tau, static).item() == pytest.approx(0.14 - float(np.hypot(0.1, 0.05)), abs=1e-6)
 
 
+def test_a_moving_margin_keeps_the_plan_that_much_further_from_moving_points_only():
+    cost = SphereCollisionCost(sphere_radius=0.08, safety_margin=0.06, positions_in_metres=lambda tau: tau[..., :3])
+    # Waypoint 5 meets a sliding point 0.05 m away and waypoint 2 a still point 0.12 m away.
+    points, velocities = [[[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]]], [[[0.2, 0.0, 0.0], [0.0, 0.0, 0.0]]]
+    tau = torch.zeros(1, 8, 9)
+    tau[0, :, 1] = 2.0
+    tau[0, 5, :2] = torch.tensor([0.1, 0.05])
+    tau[0, 2, :2] = torch.tensor([3.0, 0.12])
+    plain = cost(tau, _moving_cloud(points, velocities))
+    assert plain.item() == pytest.approx((0.14 - 0.05) + (0.14 - 0.12), abs=1e-6)
+    # 0.04 m more for the moving point (reaching 0.18 m), none for the still one.
+    wider = cost(tau, _moving_cloud(points, velocities, margin=0.04))
+    assert wider.item() == pytest.approx((0.18 - 0.05) + (0.14 - 0.12), abs=1e-6)
+    # A waypoint 0.16 m from the moving point is clear without the margin and inside it with it.
+    tau[0, 5, :2] = torch.tensor([0.1, 0.16])
+    assert cost(tau, _moving_cloud(points, velocities)).item() == pytest.approx(0.02, abs=1e-6)
+    assert cost(tau, _moving_cloud(points, velocities, margin=0.04)).item() == pytest.approx(0.02 + 0.02, abs=1e-6)
+    # The policy builds the motion with its config's margin.
+    config = CapeConfig(obstacle_motion="point_identity", moving_margin=0.04)
+    motion = moving_points(config, torch.ones(1, 2, dtype=torch.bool), torch.as_tensor(velocities))
+    assert motion.margin == 0.04 and motion.repeated(2).margin == 0.04
+
+
 def test_waypoint_steps_count_periods_from_waypoint_zero_for_every_sphere():
     torch.testing.assert_close(waypoint_steps(3, 2, 2), torch.tensor([0.0, 0.0, 0.5, 0.5, 1.0, 1.0]))
 
@@ -93,9 +118,11 @@ def test_waypoint_steps_count_periods_from_waypoint_zero_for_every_sphere():
     ("obstacle_motion", "optical_flow", "obstacle_motion: expected one of ('none', 'point_identity', 'point_identity_keep_now'), got 'optical_flow'"),
     ("motion_horizon_s", 0.0, "motion_horizon_s: expected a finite number of seconds > 0, got 0.0"),
     ("control_period_s", float("inf"), "control_period_s: expected a finite number of seconds > 0, got inf"),
+    ("moving_margin", -0.01, "moving_margin: expected metres in [0, 1), got -0.01"),
+    ("moving_margin", 0.02, "moving_margin: expected 0 with obstacle_motion 'none'"),
 ])
 def test_bad_motion_settings_are_refused_by_name(field, value, expected):
-    with pytest.raises(ValueError, match=expected.replace("(", r"\(").replace(")", r"\)")):
+    with pytest.raises(ValueError, match=re.escape(expected)):
         CapeConfig(**{field: value})
 
 
