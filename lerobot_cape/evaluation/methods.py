@@ -81,7 +81,15 @@ CAPE_SCHEDULE: dict = {"m": 2, "delta": 2, "moving_m": 1, "moving_delta": 4}
 # 92 -> 90 of 100 (docs/beyond_the_paper.md, "Moving obstacles"). A no-op where nothing moves, so it is set
 # on the moving scenes only and the static scenes' jobs keep their names (`MOVING_SCENES_ONLY`).
 CAPE_MOVING_LADDER: dict = {"moving_escalation": False}
-MOVING_SCENES_ONLY: tuple[str, ...] = (*CAPE_MOVING_LADDER,)
+# And it keeps 0.04 m more clearance to the points that move than to the still ones: the 5 collisions of 30
+# crossing validation episodes without latency were all the hand's or fingers' with a moving obstacle (an arm
+# slowed by its limits meets a waypoint later than the extrapolation assumes, and an obstacle that turns back
+# is not predicted at all). Validation (the full run's training, at its own modelled
+# latency / with none, paired): crossing (60 episodes) 43 -> 49 / 50 -> 51, late (100) 82 -> 92 / 90 -> 95 (13
+# episodes only with it succeeded, 3 only without); 0.02 m gave 47 / 51 and 91 / 94, 0.06 m stalled on crossing
+# (34 of 52 with no latency against 43). Not given to the other guided rows, whose sweeps did not test it.
+CAPE_MOVING_MARGIN: dict = {"moving_margin": 0.04}
+MOVING_SCENES_ONLY: tuple[str, ...] = (*CAPE_MOVING_LADDER, *CAPE_MOVING_MARGIN)
 # Under real-time chunking and a wrist camera's cloud CAPE keeps every re-plan as denoised (its first plan keeps the
 # ladder): there newly seen points make the check fire often (at its own modelled latency a call slower than
 # 0.15 s came in 17-53 % of the episodes), and one climb sets the latency tracker's delay, the committed prefix,
@@ -95,7 +103,7 @@ CAPE_RTC_LADDER: dict = {"rtc_escalation": False}
 LATENCY_ONLY: tuple[str, ...] = (*CAPE_RTC_LADDER,)
 # Only its switch is: its still-cloud m 2, delta 2 are the paper's, which the limited regime keeps anyway (and
 # another row's m, OMPL's below, holds in both regimes).
-FULL_REGIME_ONLY = (*FULL_REGIME_ONLY, "moving_m", "moving_delta", *CAPE_MOVING_LADDER)
+FULL_REGIME_ONLY = (*FULL_REGIME_ONLY, "moving_m", "moving_delta", *CAPE_MOVING_LADDER, *CAPE_MOVING_MARGIN)
 
 # LeRobot's own Diffusion Policy (`lerobot-train --policy.type=diffusion`, its own checkpoint), run as policy
 # type `cape_dp_guidance`: with the collision guidance (the paper's DP+Guidance) and without it (plain DP).
@@ -124,7 +132,7 @@ METHODS: dict[str, dict] = {
     "MPD+Refine": {"planner": "mpd_refine", **EXTENDED_INFERENCE, **MOVING_OBSTACLE_INFERENCE, "plan_candidates": 16},
     "CAPE (paper)": {"planner": "cape", **PAPER_INFERENCE},
     "CAPE": {"planner": "cape", **EXTENDED_INFERENCE, **MOVING_OBSTACLE_INFERENCE, **CAPE_SCHEDULE,
-             **CAPE_MOVING_LADDER},
+             **CAPE_MOVING_LADDER, **CAPE_MOVING_MARGIN},
     # Classical anchors (evaluation/classical.py): OMPL RRTConnect, no checkpoint; the first sees the
     # layout's true obstacles (an upper bound), the second only the point cloud the policies receive.
     "OMPL (true geometry)": {"planner": "ompl_true_geometry"},

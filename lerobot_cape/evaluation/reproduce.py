@@ -482,7 +482,7 @@ def checkpoint_inference(config: dict) -> dict:
     read them (`runner.load_policy` starts every row from the paper's defaults). Not the obstacles' motion:
     whether a cloud's rows stay the same points is a property of the user's pipeline, so a checkpoint loads
     with the paper's static cost until its user says so."""
-    moving = {*MOVING_OBSTACLE_INFERENCE, "moving_m", "moving_delta", "moving_escalation"}  # switched by the motion
+    moving = {*MOVING_OBSTACLE_INFERENCE, "moving_m", "moving_delta", "moving_escalation", "moving_margin"}  # need the motion
     row = {k: v for k, v in METHODS["CAPE"].items() if k not in moving}
     return {**config.get("inference", {}), **row}
 

@@ -136,13 +136,17 @@ def test_a_rows_own_replan_period_holds_in_both_regimes_and_only_capes_moving_sc
         assert "moving_escalation" not in cape, cell.task  # a no-op where nothing moves: names kept
 
 
-def test_cape_keeps_its_plans_without_the_ladder_while_points_move_on_the_full_moving_scenes_only():
+def test_cape_keeps_its_plans_without_the_ladder_and_a_wider_berth_while_points_move_on_the_full_moving_scenes_only():
     for task in MOVING_TASKS:
         cape = method_settings("CAPE", task)
-        assert cape.get("moving_escalation", True) is task.endswith("_wrist"), task  # no motion read there
+        wrist = task.endswith("_wrist")  # no motion read there
+        assert cape.get("moving_escalation", True) is wrist, task
+        assert cape.get("moving_margin", 0.0) == (0.0 if wrist else 0.04), task
         for method in METHODS:
             if method != "CAPE":
-                assert "moving_escalation" not in method_settings(method, task), (method, task)
+                assert not {"moving_escalation", "moving_margin"} & set(method_settings(method, task)), (method, task)
+    for cell in TABLE_CELLS:  # a no-op where nothing moves: Table I's names kept
+        assert "moving_margin" not in method_settings("CAPE", cell.task), cell.task
 
 
 def test_under_the_wrist_camera_cape_keeps_its_replans_without_the_ladder_only_in_jobs_that_charge_latency(
