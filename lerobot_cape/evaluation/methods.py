@@ -87,7 +87,7 @@ CAPE_MOVING_LADDER: dict = {"moving_escalation": False}
 # is not predicted at all). Validation (the full run's training, at its own modelled
 # latency / with none, paired): crossing (60 episodes) 43 -> 49 / 50 -> 51, late (100) 82 -> 92 / 90 -> 95 (13
 # episodes only with it succeeded, 3 only without); 0.02 m gave 47 / 51 and 91 / 94, 0.06 m stalled on crossing
-# (34 of 52 with no latency against 43). Not given to the other guided rows, whose sweeps did not test it.
+# (39 of 60 with no latency, 14 not completed). Not given to the other guided rows, whose sweeps did not test it.
 CAPE_MOVING_MARGIN: dict = {"moving_margin": 0.04}
 MOVING_SCENES_ONLY: tuple[str, ...] = (*CAPE_MOVING_LADDER, *CAPE_MOVING_MARGIN)
 # Under real-time chunking and a wrist camera's cloud CAPE keeps every re-plan as denoised (its first plan keeps the
