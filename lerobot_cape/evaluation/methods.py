@@ -90,15 +90,16 @@ CAPE_MOVING_LADDER: dict = {"moving_escalation": False}
 # (39 of 60 with no latency, 14 not completed). Not given to the other guided rows, whose sweeps did not test it.
 CAPE_MOVING_MARGIN: dict = {"moving_margin": 0.04}
 MOVING_SCENES_ONLY: tuple[str, ...] = (*CAPE_MOVING_LADDER, *CAPE_MOVING_MARGIN)
-# Under real-time chunking and a wrist camera's cloud CAPE keeps every re-plan as denoised (its first plan keeps the
-# ladder): there newly seen points make the check fire often (at its own modelled latency a call slower than
-# 0.15 s came in 17-53 % of the episodes), and one climb sets the latency tracker's delay, the committed prefix,
-# for the rest of the episode. Validation at its own modelled latency (the full run's training, 100 episodes per
-# cell, paired): Env3 wrist 83 -> 86, crossing wrist 37 -> 42, late wrist 35 -> 51 (27 episodes only without it
-# succeeded, 3 only with it). With the full cloud it changed nothing on Env3, Env4 and crossing (30 episodes) and
-# cost late 82 -> 79 (3 and 0), so the full regime keeps the ladder (docs/beyond_the_paper.md, "No escalation
-# under real-time chunking"). It acts only in `predict_action_chunk`, so the jobs without latency leave it out
-# and keep their names (`LATENCY_ONLY`).
+# Under real-time chunking and a wrist camera's cloud CAPE keeps every plan as denoised, without the ladder: there
+# newly seen points make the check fire often (at its own modelled latency a re-plan slower than 0.15 s came in
+# 17-53 % of the episodes), one climb sets the latency tracker's delay, the committed prefix, for the rest of the
+# episode, and a first plan that climbs holds the arm still twice as long (0.52 s against 0.26 s). Validation at
+# its own modelled latency (the full run's training, 100 episodes per cell, paired): Env3 wrist 83 -> 86,
+# crossing wrist 37 -> 42, late wrist 35 -> 57 (33 episodes only without it succeeded, 3 only with it); keeping
+# the ladder at the first plan gave 86, 42, 51. With the full cloud (re-plans only) it changed nothing on Env3,
+# Env4 and crossing (30 episodes) and cost late 82 -> 79 (3 and 0), so the full regime keeps the ladder
+# (docs/beyond_the_paper.md, "No escalation under real-time chunking"). It acts only in `predict_action_chunk`,
+# so the jobs without latency leave it out and keep their names (`LATENCY_ONLY`).
 CAPE_RTC_LADDER: dict = {"rtc_escalation": False}
 LATENCY_ONLY: tuple[str, ...] = (*CAPE_RTC_LADDER,)
 # Only its switch is: its still-cloud m 2, delta 2 are the paper's, which the limited regime keeps anyway (and

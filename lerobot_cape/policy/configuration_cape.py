@@ -189,10 +189,10 @@ class CapeConfig(PreTrainedConfig):
     # denoised: a climb takes several refinements' time, and under real-time chunking one slow call raises the
     # latency tracker's delay, so the committed prefix, for the rest of the episode (docs/configuration.md).
     moving_escalation: bool = True
-    # Whether the ladder runs at a re-plan under real-time chunking (`predict_action_chunk` after a first plan).
-    # False keeps each re-plan as denoised: LeRobot's latency tracker takes the slowest call so far as every
-    # later call's delay, so one climb lengthens the committed prefix of every call after it. The first plan,
-    # which nothing is committed to yet, keeps it; `select_action` (the simulation pausing) is not affected.
+    # Whether the ladder runs under real-time chunking (`predict_action_chunk`). False keeps each plan as
+    # denoised: LeRobot's latency tracker takes the slowest call so far as every later call's delay, so one climb
+    # lengthens the committed prefix of every call after it, and the first plan's climb holds the arm still for
+    # longer. `select_action` (the simulation pausing while the planner thinks) is not affected.
     rtc_escalation: bool = True
 
     # --- Execution: how the network runs ---

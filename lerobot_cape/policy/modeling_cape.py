@@ -402,7 +402,7 @@ def _check_summary(c: CapeConfig) -> str:
     return (f"next {c.prior_check_waypoints} segments, {c.prior_check_points_per_segment} samples each, margin "
             f"{c.prior_check_margin} m; escalation: {', then '.join(rungs) or 'none'}, "
             f"{c.escalation_candidates} candidates per rung"
-            + ("" if c.rtc_escalation else "; under real-time chunking, the first plan only"))
+            + ("" if c.rtc_escalation else "; none under real-time chunking"))
 
 
 def _require_inference_delay(inference_delay, horizon: int) -> int:

@@ -416,8 +416,8 @@ class RecedingHorizonPlanner:
             period, moving_delta CAPE's noise level.
         moving_escalation: whether the ladder runs while the cloud shows moving points (False: the plan is
             kept as denoised, and the call records 0 rungs).
-        rtc_escalation: whether the ladder runs at a re-plan under real-time chunking (`next_chunk` after the
-            first plan; False: kept as denoised, 0 rungs), where one slow call sets every later call's delay.
+        rtc_escalation: whether the ladder runs under real-time chunking (`next_chunk`; False: each plan kept
+            as denoised, 0 rungs), where one slow call sets every later call's delay and the first holds the arm.
     """
 
     method: str
@@ -489,7 +489,7 @@ class RecedingHorizonPlanner:
             tau = self._from_noise(context, point_cloud, prefix)
         rungs = self.first_plan_rungs if first else self.refinement_rungs
         tau = self._escalated(tau, rungs, context, point_cloud, tau_prior=None, executed=m, prefix=prefix,
-                              escalate=first or self.rtc_escalation)
+                              escalate=self.rtc_escalation)
         (self.first_plan_wall_times if first else self.refinement_wall_times).append(time.perf_counter() - begin)
         self.tau_0, self.next_waypoint = tau, 1
         return tau

@@ -130,7 +130,7 @@ def test_chunks_apply_best_of_k_and_the_prior_check_as_select_action_does(make_p
 
 
 @pytest.mark.parametrize("rtc_escalation", [True, False])
-def test_without_rtc_escalation_only_the_first_chunk_climbs_the_ladder_and_select_action_still_does(
+def test_without_rtc_escalation_no_chunk_climbs_the_ladder_and_select_action_still_does(
         make_policy, tiny_dataset_stats, rtc_escalation):
     # A check that fires on every plan (any point within 0.9 m of the hand): the ladder climbs whenever it
     # runs, one rung of a fresh plan from noise (T passes).
@@ -146,11 +146,10 @@ def test_without_rtc_escalation_only_the_first_chunk_climbs_the_ladder_and_selec
             before = work.snapshot()
             chunk = _chunk(policy, observation, 1, None if chunk is None else chunk[0, 2:12].clone())
             passes.append(work.since(before).get("network_calls", 0))
-    assert policy.first_plan_rungs == [1]
     if rtc_escalation:
-        assert (passes, policy.refinement_rungs) == ([2 * T, delta + T, delta + T], [1, 1])
+        assert (passes, policy.first_plan_rungs, policy.refinement_rungs) == ([2 * T, delta + T, delta + T], [1], [1, 1])
     else:
-        assert (passes, policy.refinement_rungs) == ([2 * T, delta, delta], [0, 0])
+        assert (passes, policy.first_plan_rungs, policy.refinement_rungs) == ([T, delta, delta], [0], [0, 0])
     # The simulation that pauses while the planner thinks keeps the ladder either way.
     paused = make_policy(**firing)
     preprocessor, _ = make_cape_pre_post_processors(paused.config, dataset_stats=tiny_dataset_stats)
