@@ -179,10 +179,10 @@ def effective_settings(config: PreTrainedConfig) -> dict:
 
 def method_settings(method: str, task: str, under_latency: bool = False) -> dict:
     """A row's settings on one env task (every inference field it leaves out runs at the paper's default):
-    the extended rows use the limited regime's geometry on wrist tasks, and no row the arm links or the
-    obstacles' motion there, and a row's own `LIMITED_REGIME_ROW_SETTINGS`; settings that act only while points move (`MOVING_SCENES_ONLY`, no-ops on a
-    static scene) only on the moving scenes, and those that act only under real-time chunking
-    (`LATENCY_ONLY`) only `under_latency` (a job that charges planning time)."""
+    on wrist tasks the extended rows use the limited regime's geometry, a row adds its own
+    `LIMITED_REGIME_ROW_SETTINGS`, and no row the arm links or the obstacles' motion; settings that act only
+    while points move (`MOVING_SCENES_ONLY`, no-ops on a static scene) only on the moving scenes, and those that
+    act only under real-time chunking (`LATENCY_ONLY`) only `under_latency` (a job that charges planning time)."""
     settings = dict(ROWS[method])
     if task not in MOVING_TASKS:
         for key in MOVING_SCENES_ONLY:

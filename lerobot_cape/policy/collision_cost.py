@@ -123,8 +123,8 @@ def _time_indexed_distance(centres: Tensor, point_cloud: PointCloud, within: flo
     periods = steps.detach().round().clamp(max=point_cloud.motion.periods_ahead()).long()
     times = point_cloud.space_time_coordinates().to(centres)[periods.to(centres.device)]
     queries = torch.cat([centres, times.view(1, -1, 1).expand(centres.shape[0], -1, 1)], dim=-1)
-    # The moving points' extra clearance: they count as that much nearer (the arm reaches a waypoint late
-    # when it is slowed, and a moving obstacle is elsewhere by then).
+    # The moving points' extra clearance (`moving_margin`): they count as that much nearer, for an arm that
+    # reaches a waypoint later than planned, or an obstacle that does not keep its course.
     margin = point_cloud.motion.margin
     moving = nearest_obstacle_distance(queries, point_cloud.space_time(), None if within is None else within + margin)
     return torch.minimum(static, moving - margin)
