@@ -44,6 +44,8 @@ class CapeDPGuidanceConfig(DiffusionConfig):
         safety_margin: epsilon, safety distance (m) added to the radius in the cost.
         obstacle_motion, motion_horizon_s, control_period_s: time-indexed guidance, as `CapeConfig`'s
             (action j of a chunk is j - (n_obs_steps - 1) control periods after the observation).
+        moving_margin: metres nearer the moving points count in the time-indexed cost, as `CapeConfig`'s
+            (0: as near as they are; only with `obstacle_motion`).
     """
 
     guidance_scale: float = 0.2
@@ -55,10 +57,12 @@ class CapeDPGuidanceConfig(DiffusionConfig):
     obstacle_motion: str = "none"
     motion_horizon_s: float = 1.0
     control_period_s: float = 0.1
+    moving_margin: float = 0.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        validate_motion_settings(self.obstacle_motion, self.motion_horizon_s, self.control_period_s)
+        validate_motion_settings(self.obstacle_motion, self.motion_horizon_s, self.control_period_s,
+                                 self.moving_margin)
         if self.guidance_space not in GUIDANCE_SPACES:
             raise ValueError(
                 f"guidance_space: expected one of {GUIDANCE_SPACES}, got {self.guidance_space!r}"

@@ -110,7 +110,7 @@ def moving_points(config, mask: Tensor, velocities: Tensor) -> ObstacleMotion | 
         return None
     return ObstacleMotion(moving, velocities, config.control_period_s, config.motion_horizon_s,
                           keep_now=config.obstacle_motion == "point_identity_keep_now",
-                          margin=getattr(config, "moving_margin", 0.0))  # DP+Guidance's config has none
+                          margin=config.moving_margin)
 
 
 # Metres per second of the time coordinate of a space-time cloud: one period (0.1 s) apart is 100 m, so a

@@ -125,3 +125,20 @@ def test_with_obstacle_motion_the_chunk_is_guided_against_where_the_points_will_
     static.observe_obstacles(_batch(points, mask))
     _chunk(static, _batch(moved, mask), noise)
     assert static.diffusion.point_cloud.motion is None
+
+
+def test_a_moving_margin_reaches_the_chunks_motion_and_needs_obstacle_motion(stock_policy):
+    guided = _guided(stock_policy, guidance_scale=1.0, guidance_space="metric", chi=25,
+                     obstacle_motion="point_identity", motion_horizon_s=1.0, moving_margin=0.04)
+    guided.reset()
+    points, mask = torch.tensor([[[0.5, 0.0, 0.1], [0.3, 0.3, 0.1]]]), torch.ones(1, 2)
+    guided.observe_obstacles(_batch(points, mask))
+    moved = points + torch.tensor([[[0.02, 0.0, 0.0], [0.0, 0.0, 0.0]]])
+    guided.observe_obstacles(_batch(moved, mask))
+    _chunk(guided, _batch(moved, mask), torch.randn(1, 16, 9, generator=torch.Generator().manual_seed(1)))
+    assert guided.diffusion.point_cloud.motion.margin == 0.04
+    with pytest.raises(ValueError, match=r"moving_margin: expected 0 with obstacle_motion 'none'.*got 0.04"):
+        CapeDPGuidanceConfig.from_diffusion_config(_tiny_diffusion_config(), moving_margin=0.04)
+    with pytest.raises(ValueError, match=r"moving_margin: expected metres in \[0, 1\), got 1.5"):
+        CapeDPGuidanceConfig.from_diffusion_config(_tiny_diffusion_config(), obstacle_motion="point_identity",
+                                                   moving_margin=1.5)
