@@ -87,7 +87,9 @@ CAPE_MOVING_LADDER: dict = {"moving_escalation": False}
 # is not predicted at all). Validation (the full run's training, at its own modelled
 # latency / with none, paired): crossing (60 episodes) 43 -> 49 / 50 -> 51, late (100) 82 -> 92 / 90 -> 95 (13
 # episodes only with it succeeded, 3 only without); 0.02 m gave 47 / 51 and 91 / 94, 0.06 m stalled on crossing
-# (39 of 60 with no latency, 14 not completed). Not given to the other guided rows, whose sweeps did not test it.
+# (39 of 60 with no latency, 14 not completed). The other guided rows, given 0.04 m on the same episodes, lost
+# (MPD+Refine, late at its latency 19 -> 14 of 100) or moved within chance or not at all (DP+Guidance, MPD):
+# theirs stay 0.
 CAPE_MOVING_MARGIN: dict = {"moving_margin": 0.04}
 MOVING_SCENES_ONLY: tuple[str, ...] = (*CAPE_MOVING_LADDER, *CAPE_MOVING_MARGIN)
 # Under real-time chunking and a wrist camera's cloud CAPE keeps every plan as denoised, without the ladder: there
@@ -101,6 +103,10 @@ MOVING_SCENES_ONLY: tuple[str, ...] = (*CAPE_MOVING_LADDER, *CAPE_MOVING_MARGIN)
 # (docs/beyond_the_paper.md, "No escalation under real-time chunking"). It acts only in `predict_action_chunk`,
 # so the jobs without latency leave it out and keep their names (`LATENCY_ONLY`).
 CAPE_RTC_LADDER: dict = {"rtc_escalation": False}
+# MPD+Refine has the same check and ladder after each plan from noise; given the same switch on the same validation
+# episodes (at its own modelled latency, paired) it went Env3 wrist 50 -> 54 (4 only with it, none only without),
+# crossing wrist 9 -> 9 (1 / 1), late wrist 12 -> 12 (no episode changed), so its row takes it too.
+MPD_REFINE_RTC_LADDER: dict = {"rtc_escalation": False}
 LATENCY_ONLY: tuple[str, ...] = (*CAPE_RTC_LADDER,)
 # Only its switch is: its still-cloud m 2, delta 2 are the paper's, which the limited regime keeps anyway (and
 # another row's m, OMPL's below, holds in both regimes).
@@ -150,7 +156,7 @@ ORACLE = "OMPL oracle"
 REALTIME_ANCHORS: dict[str, dict] = {ORACLE: {"planner": "ompl_oracle"}}
 ROWS: dict[str, dict] = {**METHODS, **REALTIME_ANCHORS}  # every row any study may name
 # What a row adds under the wrist camera (the limited regime) of its own, beyond `LIMITED_REGIME_INFERENCE`.
-LIMITED_REGIME_ROW_SETTINGS: dict[str, dict] = {"CAPE": CAPE_RTC_LADDER}
+LIMITED_REGIME_ROW_SETTINGS: dict[str, dict] = {"CAPE": CAPE_RTC_LADDER, "MPD+Refine": MPD_REFINE_RTC_LADDER}
 
 
 def inference_fields(config_class: type[PreTrainedConfig]) -> tuple[str, ...]:

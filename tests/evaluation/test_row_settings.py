@@ -149,12 +149,12 @@ def test_cape_keeps_its_plans_without_the_ladder_and_a_wider_berth_while_points_
         assert "moving_margin" not in method_settings("CAPE", cell.task), cell.task
 
 
-def test_under_the_wrist_camera_cape_keeps_its_replans_without_the_ladder_only_in_jobs_that_charge_latency(
+def test_under_the_wrist_camera_cape_and_mpd_refine_drop_the_ladder_only_in_jobs_that_charge_latency(
         main_job_config):
     full = json.loads(resolve_config("reproduce_full").read_text())
     jobs = plan_jobs(full)
     for job in jobs:
-        expected = job.method == "CAPE" and bool(job.latency) and job.task.endswith("_wrist")
+        expected = job.method in ("CAPE", "MPD+Refine") and bool(job.latency) and job.task.endswith("_wrist")
         assert (job.settings.get("rtc_escalation", True) is False) is expected, job.name
     # Every job that charges no latency keeps the name it had before the switch: it is not in the settings.
     assert not any("rtc_escalation" in j.name for j in jobs if not j.latency)

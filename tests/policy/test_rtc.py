@@ -129,15 +129,17 @@ def test_chunks_apply_best_of_k_and_the_prior_check_as_select_action_does(make_p
     assert 0 <= policy.refinement_rungs[0] <= len(policy._planner.ladder.levels)
 
 
+@pytest.mark.parametrize("planner", ["cape", "mpd_refine"])  # the two rows that set it
 @pytest.mark.parametrize("rtc_escalation", [True, False])
 def test_without_rtc_escalation_no_chunk_climbs_the_ladder_and_select_action_still_does(
-        make_policy, tiny_dataset_stats, rtc_escalation):
+        make_policy, tiny_dataset_stats, rtc_escalation, planner):
     # A check that fires on every plan (any point within 0.9 m of the hand): the ladder climbs whenever it
     # runs, one rung of a fresh plan from noise (T passes).
-    firing = {"planner": "cape", "prior_check": True, "prior_check_margin": 0.9, "escalation_deltas": (),
+    firing = {"planner": planner, "prior_check": True, "prior_check_margin": 0.9, "escalation_deltas": (),
               "escalation_candidates": 1, "rtc_escalation": rtc_escalation}
     policy = make_policy(**firing)
-    T, delta = policy.config.num_diffusion_steps, policy.config.delta
+    T = policy.config.num_diffusion_steps
+    delta = policy.config.delta if planner == "cape" else T  # MPD+Refine re-plans from noise
     observation = task_in_workspace(tiny_dataset_stats)
     passes = []
     with torch.inference_mode():
