@@ -1083,6 +1083,8 @@ def main(argv: list[str] | None = None) -> None:
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.platform()}",
         # Every stage's own time, summed over the invocations that ran it (a resumed run reuses stages).
         **stages,
+        # The stages' times summed (the key's name kept for older results): more than the clock showed where
+        # stages ran side by side (the DP trainings beside CAPE's); `this_invocation_s` is the wall clock.
         "wall_time_s": round(sum(stages.values()), 1),
         "this_invocation_s": round(time.perf_counter() - started, 1),
     }
