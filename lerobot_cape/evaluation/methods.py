@@ -102,12 +102,11 @@ MOVING_SCENES_ONLY: tuple[str, ...] = (*CAPE_MOVING_LADDER, *CAPE_MOVING_MARGIN)
 # Env4 and crossing (30 episodes) and cost late 82 -> 79 (3 and 0), so the full regime keeps the ladder
 # (docs/beyond_the_paper.md, "No escalation under real-time chunking"). It acts only in `predict_action_chunk`,
 # so the jobs without latency leave it out and keep their names (`LATENCY_ONLY`).
-CAPE_RTC_LADDER: dict = {"rtc_escalation": False}
 # MPD+Refine has the same check and ladder after each plan from noise; given the same switch on the same validation
 # episodes (at its own modelled latency, paired) it went Env3 wrist 50 -> 54 (4 only with it, none only without),
 # crossing wrist 9 -> 9 (1 / 1), late wrist 12 -> 12 (no episode changed), so its row takes it too.
-MPD_REFINE_RTC_LADDER: dict = {"rtc_escalation": False}
-LATENCY_ONLY: tuple[str, ...] = (*CAPE_RTC_LADDER,)
+RTC_WITHOUT_LADDER: dict = {"rtc_escalation": False}
+LATENCY_ONLY: tuple[str, ...] = (*RTC_WITHOUT_LADDER,)
 # Only its switch is: its still-cloud m 2, delta 2 are the paper's, which the limited regime keeps anyway (and
 # another row's m, OMPL's below, holds in both regimes).
 FULL_REGIME_ONLY = (*FULL_REGIME_ONLY, "moving_m", "moving_delta", *CAPE_MOVING_LADDER, *CAPE_MOVING_MARGIN)
@@ -156,7 +155,7 @@ ORACLE = "OMPL oracle"
 REALTIME_ANCHORS: dict[str, dict] = {ORACLE: {"planner": "ompl_oracle"}}
 ROWS: dict[str, dict] = {**METHODS, **REALTIME_ANCHORS}  # every row any study may name
 # What a row adds under the wrist camera (the limited regime) of its own, beyond `LIMITED_REGIME_INFERENCE`.
-LIMITED_REGIME_ROW_SETTINGS: dict[str, dict] = {"CAPE": CAPE_RTC_LADDER, "MPD+Refine": MPD_REFINE_RTC_LADDER}
+LIMITED_REGIME_ROW_SETTINGS: dict[str, dict] = {"CAPE": RTC_WITHOUT_LADDER, "MPD+Refine": RTC_WITHOUT_LADDER}
 
 
 def inference_fields(config_class: type[PreTrainedConfig]) -> tuple[str, ...]:
