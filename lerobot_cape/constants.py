@@ -11,6 +11,9 @@ OBS_POINT_CLOUD_MASK = "observation.point_cloud_mask"
 # The arm's 7 joint angles (rad): not a network input; full-body guidance (`arm_links`) reads them to
 # place the links along a plan.
 OBS_JOINTS = "observation.joint_positions"
+# (B, P, 3) m/s of each cloud row as the camera pipeline estimates it (`lerobot_cape.perception.part_motion`),
+# zero where none is seen; read by a policy with `obstacle_motion = "observed"`.
+OBS_POINT_CLOUD_VELOCITY = "observation.point_cloud_velocity"
 
 # Raw keys the Gymnasium environment returns, before LeRobot's preprocess_observation.
 ENV_STATE = "agent_pos"
@@ -18,6 +21,7 @@ ENV_GOAL = "goal"
 ENV_POINT_CLOUD = "point_cloud"
 ENV_POINT_CLOUD_MASK = "point_cloud_mask"
 ENV_JOINTS = "joint_positions"
+ENV_POINT_CLOUD_VELOCITY = "point_cloud_velocity"
 
 TASK_DESCRIPTION = "Move the end-effector to the target object without touching any obstacle."
 
@@ -29,10 +33,12 @@ __all__ = [
     "OBS_POINT_CLOUD",
     "OBS_POINT_CLOUD_MASK",
     "OBS_JOINTS",
+    "OBS_POINT_CLOUD_VELOCITY",
     "ENV_STATE",
     "ENV_GOAL",
     "ENV_POINT_CLOUD",
     "ENV_POINT_CLOUD_MASK",
     "ENV_JOINTS",
+    "ENV_POINT_CLOUD_VELOCITY",
     "TASK_DESCRIPTION",
 ]

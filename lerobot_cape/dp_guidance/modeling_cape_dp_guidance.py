@@ -26,7 +26,7 @@ from lerobot_cape.dp_guidance.configuration_cape_dp_guidance import CapeDPGuidan
 from lerobot_cape.policy import work
 from lerobot_cape.policy.collision_cost import SphereCollisionCost
 from lerobot_cape.policy.diffusion import PointCloud, guidance_gradient
-from lerobot_cape.policy.motion import ObstacleMotion, PointIdentityMotion, moving_points
+from lerobot_cape.policy.motion import ObstacleMotion, PointIdentityMotion, moving_points, observed_velocities
 
 # LeRobot's min-max normaliser replaces a zero range by this epsilon; the inverse here must match it.
 _MIN_MAX_EPS = 1e-8
@@ -82,7 +82,7 @@ class CapeDPGuidancePolicy(DiffusionPolicy):
     def reset(self) -> None:
         super().reset()
         self._chunks_since_reset = 0
-        self._motion = PointIdentityMotion() if self.config.obstacle_motion != "none" else None
+        self._motion = PointIdentityMotion() if self.config.obstacle_motion.startswith("point_identity") else None
         self._obstacle_motion: ObstacleMotion | None = None
 
     @torch.no_grad()
@@ -94,8 +94,11 @@ class CapeDPGuidancePolicy(DiffusionPolicy):
     def observe_obstacles(self, batch: dict[str, Tensor]) -> None:
         """One control period's cloud, for the velocities of its points (with `obstacle_motion`; the real-time
         executor calls it every period, as `select_action` does)."""
-        cloud = _point_cloud(batch) if self._motion is not None else None
+        cloud = _point_cloud(batch) if self.config.obstacle_motion != "none" else None
         if cloud is None:
+            return
+        if self.config.obstacle_motion == "observed":
+            self._obstacle_motion = moving_points(self.config, cloud.mask, observed_velocities(batch, cloud.mask))
             return
         elapsed = torch.full((len(cloud.points),), self.config.control_period_s)
         self._obstacle_motion = moving_points(self.config, cloud.mask,
@@ -105,7 +108,7 @@ class CapeDPGuidancePolicy(DiffusionPolicy):
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
         """LeRobot's chunk, sampled with guidance against the batch's point cloud; timed."""
         self.diffusion.point_cloud = _point_cloud(batch)
-        if self.diffusion.point_cloud is not None and self._motion is not None:
+        if self.diffusion.point_cloud is not None and self.config.obstacle_motion != "none":
             self.diffusion.point_cloud.motion = self._obstacle_motion
         started = time.perf_counter()
         actions = super().predict_action_chunk(batch, noise=noise)

@@ -17,11 +17,13 @@ from lerobot_cape.constants import (
     ENV_JOINTS,
     ENV_POINT_CLOUD,
     ENV_POINT_CLOUD_MASK,
+    ENV_POINT_CLOUD_VELOCITY,
     ENV_STATE,
     OBS_GOAL,
     OBS_JOINTS,
     OBS_POINT_CLOUD,
     OBS_POINT_CLOUD_MASK,
+    OBS_POINT_CLOUD_VELOCITY,
     OBS_STATE,
     POSE_DIM,
 )
@@ -57,6 +59,9 @@ class PandaClutterEnvConfig(EnvConfig):
     wrist_segmentation: wrist regime only: "robot_model" (default) keeps what a real depth camera gives and
         removes table, target and robot with `lerobot_cape.perception`; "render" draws the obstacles alone
         (perfect segmentation, the benchmark's earlier wrist regime), for comparing the two.
+    point_cloud_velocity: wrist regime with a voxel_max_age (the moving scenes' by default): also hand the policy
+        `observation.point_cloud_velocity`, each cloud row's velocity as the wrist camera's frames show it
+        (`lerobot_cape.perception.part_motion`), for a policy with `obstacle_motion=observed`.
 
     The point cloud and its mask are FeatureType.ENV: LeRobot hands them to the policy as
     `observation.point_cloud` / `observation.point_cloud_mask`, and a policy whose normalization
@@ -77,6 +82,7 @@ class PandaClutterEnvConfig(EnvConfig):
     front_camera_height: int = 240
     front_camera_width: int = 320
     voxel_max_age: float | None = None
+    point_cloud_velocity: bool = False
     latency_mode: str | None = None
     latency_periods: float | None = None
     latency_calibration: str | None = None
@@ -89,6 +95,7 @@ class PandaClutterEnvConfig(EnvConfig):
             ENV_POINT_CLOUD: OBS_POINT_CLOUD,
             ENV_POINT_CLOUD_MASK: OBS_POINT_CLOUD_MASK,
             ENV_JOINTS: OBS_JOINTS,
+            ENV_POINT_CLOUD_VELOCITY: OBS_POINT_CLOUD_VELOCITY,
         }
     )
 
@@ -100,6 +107,11 @@ class PandaClutterEnvConfig(EnvConfig):
             raise ValueError(f"front_camera: expected true or false, got {self.front_camera!r}")
         if self.front_camera and self.regime != "wrist":
             raise ValueError(f"front_camera: expected a wrist-regime task (<scene>_wrist), got {self.task!r}")
+        if not isinstance(self.point_cloud_velocity, bool):
+            raise ValueError(f"point_cloud_velocity: expected true or false, got {self.point_cloud_velocity!r}")
+        if self.point_cloud_velocity and self.regime != "wrist":
+            raise ValueError(f"point_cloud_velocity: expected a wrist-regime task (<scene>_wrist; the full regime's "
+                             f"rows are tracked points), got {self.task!r}")
         if self.wrist_segmentation not in ("robot_model", "render"):
             raise ValueError(
                 f"wrist_segmentation: expected 'robot_model' or 'render', got {self.wrist_segmentation!r}")
@@ -126,6 +138,9 @@ class PandaClutterEnvConfig(EnvConfig):
             ENV_POINT_CLOUD_MASK: PolicyFeature(type=FeatureType.ENV, shape=(self.point_cloud_size,)),
             ENV_JOINTS: PolicyFeature(type=FeatureType.ENV, shape=(7,)),
         }
+        if self.point_cloud_velocity:
+            self.features[ENV_POINT_CLOUD_VELOCITY] = PolicyFeature(type=FeatureType.ENV,
+                                                                    shape=(self.point_cloud_size, 3))
 
     def latency_settings(self):
         """The `realtime.LatencySettings` these fields ask for, None for the synchronous rollout."""
@@ -161,6 +176,7 @@ class PandaClutterEnvConfig(EnvConfig):
             "wrist_segmentation": self.wrist_segmentation,
             "front_camera_size": (self.front_camera_height, self.front_camera_width),
             "voxel_max_age": self.voxel_max_age,
+            "point_cloud_velocity": self.point_cloud_velocity,
         }
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:

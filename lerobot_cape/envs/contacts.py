@@ -42,6 +42,14 @@ class ContactMonitor:
         hand = (self._is_hand[a] | self._is_hand[b]) & robot_obstacle
         return float(data.contact.dist[: data.ncon][robot_obstacle].min()), bool(hand.any())
 
+    def touched_obstacles(self, data: mujoco.MjData) -> tuple[int, ...]:
+        """Layout indices (sorted) of the obstacles some robot geom touches in `data.contact`; a layout's moving
+        obstacles are numbered after its static ones (`moving_obstacles_xml`)."""
+        geoms = data.contact.geom[: data.ncon]
+        touched = {self.obstacle_index[int(o)] for r, o in (*geoms, *geoms[:, ::-1])
+                   if self._is_robot[r] and self._is_obstacle[o]}
+        return tuple(sorted(touched))
+
     def clearance(self, data: mujoco.MjData) -> float:
         """Smallest signed robot-obstacle distance (m), capped at `clearance_range`.
 

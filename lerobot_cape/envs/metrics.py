@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import gymnasium as gym
@@ -47,6 +47,10 @@ class EpisodeMetrics:
     torque_limited_steps: int = 0
     velocity_limited_steps: int = 0
     acceleration_limited_steps: int = 0
+    # the obstacles the first contact touched (layout indices; a moving scene's moving ones after its static
+    # ones) and whether one of them moves; empty and False without a collision, and in records made before
+    collision_obstacles: list[int] = field(default_factory=list)
+    moving_collision: bool = False
 
 
 def append_metrics(path: str | Path, record: EpisodeMetrics) -> None:
@@ -124,6 +128,8 @@ class RecordEpisodeMetrics(gym.Wrapper):
             mean_squared_jerk=mean_squared_jerk(path, CONTROL_PERIOD),
             min_clearance=float(info["min_clearance"]),
             hand_collision=bool(info["hand_collision"]),
+            collision_obstacles=[int(i) for i in info.get("collision_obstacles", [])],
+            moving_collision=bool(info.get("moving_collision", False)),
             ik_unreachable_steps=running["ik_unreachable_steps"],
             **{f"{limit}_limited_steps": running[f"{limit}_limited_steps"] for limit in LIMITS},
         )

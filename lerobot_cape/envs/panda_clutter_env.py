@@ -10,7 +10,9 @@ Outcomes (info["outcome"], also the per-episode record of `metrics.RecordEpisode
   within `goal_orientation_tolerance` (default 20 deg, geodesic angle) of the goal orientation,
   with no collision so far. The episode terminates.
 - "collision": any contact between a robot geom (arm, hand, fingers) and an obstacle geom at any
-  physics step. The episode terminates. `hand_collision` says whether the hand or fingers touched.
+  physics step. The episode terminates. `hand_collision` says whether the hand or fingers touched,
+  `collision_obstacles` which obstacles the first contact touched (layout indices, a moving scene's moving
+  obstacles after its static ones) and `moving_collision` whether one of them moves.
 - "not_completed": truncated at `max_episode_steps` without either.
 - "running": the episode is still going.
 Reward: 1.0 on the step that succeeds, else 0.0. Success is checked at the end of each control step.
@@ -53,6 +55,7 @@ from lerobot_cape.constants import (
     ENV_JOINTS,
     ENV_POINT_CLOUD,
     ENV_POINT_CLOUD_MASK,
+    ENV_POINT_CLOUD_VELOCITY,
     ENV_STATE,
     POSE_DIM,
     TASK_DESCRIPTION,
@@ -63,7 +66,7 @@ from lerobot_cape.envs.contacts import ContactMonitor
 from lerobot_cape.envs.layouts import get_layout
 from lerobot_cape.envs.mjcf import SCENE_CAMERA, TARGET_NAME, build_model
 from lerobot_cape.envs.moving_obstacles import MOVING_VOXEL_MAX_AGE, MovingObstacleDriver, MovingSurfaceCloud
-from lerobot_cape.envs.point_cloud import VoxelCloud, fixed_size_cloud, sample_obstacle_surfaces
+from lerobot_cape.envs.point_cloud import VoxelCloud, sample_obstacle_surfaces
 from lerobot_cape.envs.scenes import (
     MOVING_SCENE_NAMES,
     N_EPISODES,
@@ -73,6 +76,7 @@ from lerobot_cape.envs.scenes import (
     benchmark_episode,
 )
 from lerobot_cape.perception import DepthPointCloud, KeepOutBox, RobotBodyFilter, TablePlane, TimedVoxelCloud
+from lerobot_cape.perception.voxels import fixed_size_cloud_and_velocities
 from lerobot_cape.robot.ik import IKResult, TcpTargetTracker, TrackedStep
 from lerobot_cape.robot.panda_model import (
     JOINT_LOWER,
@@ -145,6 +149,10 @@ class PandaClutterEnv(gym.Env):
         voxel_max_age: wrist regime: the accumulated cloud drops voxels no frame has seen for this long (s,
             `lerobot_cape.perception.TimedVoxelCloud`); None: MOVING_VOXEL_MAX_AGE in the moving scenes
             (crossing, late), no limit in the static ones.
+        point_cloud_velocity: also observe `point_cloud_velocity` (P, 3), the velocity of each cloud row as the
+            wrist camera's successive frames show it (`lerobot_cape.perception.part_motion`), zero where none
+            is seen; the cloud itself is unchanged. Wrist regime with a `voxel_max_age` and "robot_model" only
+            (the full regime's rows are tracked points, from which a policy reads velocities itself).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": int(round(1 / CONTROL_PERIOD))}
@@ -168,6 +176,7 @@ class PandaClutterEnv(gym.Env):
         front_camera: bool = False,
         front_camera_size: tuple[int, int] = (240, 320),
         voxel_max_age: float | None = None,
+        point_cloud_velocity: bool = False,
     ):
         if scene not in SCENES:
             raise ValueError(f"scene: expected one of {list(SCENES)}, got {scene!r}")
@@ -213,6 +222,16 @@ class PandaClutterEnv(gym.Env):
                 f"front_camera: expected the wrist regime with wrist_segmentation='robot_model', got regime "
                 f"{regime!r}, wrist_segmentation {wrist_segmentation!r}"
             )
+        if not isinstance(point_cloud_velocity, bool):
+            raise ValueError(f"point_cloud_velocity: expected true or false, got {point_cloud_velocity!r}")
+        if point_cloud_velocity and (regime != "wrist" or self.voxel_max_age is None
+                                     or wrist_segmentation != "robot_model"):
+            raise ValueError(
+                "point_cloud_velocity: expected the wrist regime with a voxel_max_age (a moving scene's, or given) "
+                f"and wrist_segmentation='robot_model', got regime {regime!r}, voxel_max_age {self.voxel_max_age!r}, "
+                f"wrist_segmentation {wrist_segmentation!r}"
+            )
+        self.point_cloud_velocity = point_cloud_velocity
         self.wrist_segmentation, self.front_camera = wrist_segmentation, bool(front_camera)
         self.front_camera_size = tuple(int(v) for v in front_camera_size)
 
@@ -229,6 +248,8 @@ class PandaClutterEnv(gym.Env):
                 ENV_POINT_CLOUD_MASK: spaces.Box(0.0, 1.0, shape=(p,), dtype=np.float32),
                 ENV_JOINTS: spaces.Box(JOINT_LOWER.astype(np.float32), JOINT_UPPER.astype(np.float32),
                                        dtype=np.float32),
+                **({ENV_POINT_CLOUD_VELOCITY: spaces.Box(-np.inf, np.inf, shape=(p, 3), dtype=np.float32)}
+                   if point_cloud_velocity else {}),
             }
         )
         self.action_space = spaces.Box(_ACTION_LOW, _ACTION_HIGH, dtype=np.float32)
@@ -284,12 +305,19 @@ class PandaClutterEnv(gym.Env):
                 velocity_hit = True
             # mj_step's contacts belong to the state it started from; the final state is checked below.
             distance, hand_hit = self._contacts.robot_obstacle_contact(self.data)
+            self._note_first_contact(distance)
             deepest, hand = min(deepest, distance), hand or hand_hit
         if self._movers is not None:
             self._movers.apply(self.data)
         mujoco.mj_forward(self.model, self.data)
         distance, hand_hit = self._contacts.robot_obstacle_contact(self.data)
+        self._note_first_contact(distance)
         return min(deepest, distance), hand or hand_hit, torque_hit, velocity_hit
+
+    def _note_first_contact(self, distance: float) -> None:
+        """Which obstacles the episode's first robot-obstacle contact touched (the collision's)."""
+        if distance < np.inf and not self._episode["collision_obstacles"]:
+            self._episode["collision_obstacles"] = list(self._contacts.touched_obstacles(self.data))
 
     # --- observation ------------------------------------------------------------------------
 
@@ -326,6 +354,7 @@ class PandaClutterEnv(gym.Env):
             ),
             robot=RobotBodyFilter(self.model, joints, margin=DEPTH_SEGMENTATION_MARGIN),
             max_age=self.voxel_max_age,
+            point_motion=self.point_cloud_velocity,
         )
         return self._depth_cloud
 
@@ -345,13 +374,17 @@ class PandaClutterEnv(gym.Env):
         points = self._full_cloud if self.regime == "full" else self._seen.points
         if self.regime == "full" and self._moving_cloud is not None:
             points = self._moving_cloud.points(self.data.time)
-        cloud, mask = fixed_size_cloud(points, self.point_cloud_size, self.np_random)
+        velocities = self._seen.velocities if self.point_cloud_velocity else None
+        # The same rows as without velocities, for the same generator state.
+        cloud, mask, velocities = fixed_size_cloud_and_velocities(points, velocities, self.point_cloud_size,
+                                                                  self.np_random)
         return {
             ENV_STATE: self._tcp_pose().astype(np.float32),
             ENV_GOAL: np.asarray(self.layout.goal_pose, dtype=np.float32),
             ENV_POINT_CLOUD: cloud,
             ENV_POINT_CLOUD_MASK: mask,
             ENV_JOINTS: self.data.qpos[self._qpos_indices].astype(np.float32),
+            **({ENV_POINT_CLOUD_VELOCITY: velocities} if self.point_cloud_velocity else {}),
         }
 
     def _info(self, ik_unreachable: bool = False, limited: dict[str, bool] | None = None) -> dict:
@@ -361,6 +394,9 @@ class PandaClutterEnv(gym.Env):
             "is_success": episode["outcome"] == "success",
             "collision": episode["collision"],
             "hand_collision": episode["hand_collision"],
+            # The first contact's obstacles (layout indices, moving ones after the static ones) and whether one moves.
+            "collision_obstacles": list(episode["collision_obstacles"]),
+            "moving_collision": any(i >= len(self.layout.obstacles) for i in episode["collision_obstacles"]),
             "outcome": episode["outcome"],
             "min_clearance": episode["min_clearance"],
             "ik_unreachable": bool(ik_unreachable),
@@ -412,6 +448,7 @@ class PandaClutterEnv(gym.Env):
             "outcome": "running",
             "collision": False,
             "hand_collision": False,
+            "collision_obstacles": [],
             "min_clearance": self._contacts.clearance(self.data),
         }
         return self._observation(), self._info()

@@ -156,6 +156,17 @@ REALTIME_ANCHORS: dict[str, dict] = {ORACLE: {"planner": "ompl_oracle"}}
 ROWS: dict[str, dict] = {**METHODS, **REALTIME_ANCHORS}  # every row any study may name
 # What a row adds under the wrist camera (the limited regime) of its own, beyond `LIMITED_REGIME_INFERENCE`.
 LIMITED_REGIME_ROW_SETTINGS: dict[str, dict] = {"CAPE": RTC_WITHOUT_LADDER, "MPD+Refine": RTC_WITHOUT_LADDER}
+# Under the wrist camera on the moving scenes CAPE reads the obstacles' motion as the camera's frames show it
+# (`perception.part_motion`: each frame's parts registered against the previous frame; the env's
+# `point_cloud_velocity`), with the full regime's moving-point options. Validation (the full run's training, 100
+# episodes per cell, paired; docs/beyond_the_paper.md, "Motion from the wrist camera"): at its own modelled latency
+# crossing 41 -> 58, late 57 -> 68; with none 51 -> 71, 64 -> 82. MPD+Refine and DP+Guidance, given the same
+# reading on the same episodes at their own latency, moved within chance or lost (crossing 9 -> 7, 6 -> 5), so
+# theirs stay without it. On the static scenes there is no time window, so no estimate: Table I is unchanged.
+OBSERVED_MOTION: dict = {"obstacle_motion": "observed", "motion_horizon_s": 1.0}
+LIMITED_REGIME_MOVING_ROW_SETTINGS: dict[str, dict] = {
+    "CAPE": {**OBSERVED_MOTION, **CAPE_SCHEDULE, **CAPE_MOVING_LADDER, **CAPE_MOVING_MARGIN},
+}
 
 
 def inference_fields(config_class: type[PreTrainedConfig]) -> tuple[str, ...]:
@@ -198,6 +209,8 @@ def method_settings(method: str, task: str, under_latency: bool = False) -> dict
         settings.update(LIMITED_REGIME_ROW_SETTINGS.get(method, {}))
         for key in FULL_REGIME_ONLY:
             settings.pop(key, None)
+        if task in MOVING_TASKS:
+            settings.update(LIMITED_REGIME_MOVING_ROW_SETTINGS.get(method, {}))
     if not under_latency:
         for key in LATENCY_ONLY:
             settings.pop(key, None)

@@ -138,7 +138,10 @@ def run_job(policy_path: str | Path, job: Job, out_dir: Path, env_kwargs: dict |
     episode of the job as its record is written, resumed ones first (the main job's bar counts them).
     """
     torch.set_num_threads(1)  # jobs run one per core
-    env_cfg = make_env_config(ENV_TYPE, task=job.task, **(env_kwargs or {}))
+    env_kwargs = dict(env_kwargs or {})
+    if job.settings.get("obstacle_motion") == "observed":  # the velocities the camera's frames show
+        env_kwargs["point_cloud_velocity"] = True
+    env_cfg = make_env_config(ENV_TYPE, task=job.task, **env_kwargs)
     envs = make_env(env_cfg, n_envs=1)
     env = envs[ENV_TYPE][0]
     policy, preprocessor, postprocessor = load_policy(policy_path, env_cfg, job.settings)

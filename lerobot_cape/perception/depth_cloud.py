@@ -22,8 +22,15 @@ from lerobot_cape.perception.camera import (
     depth_scale,
 )
 from lerobot_cape.perception.filters import KeepOutBox, RobotBodyFilter, TablePlane
+from lerobot_cape.perception.part_motion import PartMotion
 from lerobot_cape.perception.time_window import TimedVoxelCloud
-from lerobot_cape.perception.voxels import VoxelCloud, _HashTable, fixed_size_cloud, voxel_downsample
+from lerobot_cape.perception.voxels import (
+    VoxelCloud,
+    _HashTable,
+    fixed_size_cloud,
+    fixed_size_cloud_and_velocities,
+    voxel_downsample,
+)
 
 # MuJoCo cameras look along -z with y up; OpenCV (and RealSense) cameras along +z with y down.
 MUJOCO_FROM_OPENCV = np.diag([1.0, -1.0, -1.0])
@@ -123,6 +130,9 @@ class DepthPointCloud:
             a frame (idle); 1 for the env's cameras and for a RealSense D435 at 640 x 480 (fx ~385 px) to 2 m.
         max_age: None (default): the accumulated cloud keeps every voxel; seconds: it drops voxels no frame
             has seen for that long (`TimedVoxelCloud`, for obstacles that move; `add_frame` then needs `time`).
+        point_motion: estimate how the points move, each camera's frames registered part by part against its
+            previous frame (`part_motion.PartMotion`); `velocities` then gives them. Needs `max_age` and
+            `accumulate` (a cloud that keeps every voxel keeps a moving obstacle's old places as still points).
     """
 
     def __init__(
@@ -135,7 +145,13 @@ class DepthPointCloud:
         accumulate: bool = True,
         pixel_stride: int | str = 1,
         max_age: float | None = None,
+        point_motion: bool = False,
     ):
+        if not isinstance(point_motion, bool):
+            raise ValueError(f"point_motion: expected true or false, got {point_motion!r}")
+        if point_motion and (max_age is None or not accumulate):
+            raise ValueError(f"point_motion: expected with max_age (seconds) and accumulate, got max_age={max_age!r}, "
+                             f"accumulate={accumulate!r}")
         if not cameras:
             raise ValueError("cameras: expected at least one DepthCamera, got none")
         if pixel_stride != "auto" and (isinstance(pixel_stride, bool) or not isinstance(pixel_stride, int)
@@ -160,6 +176,7 @@ class DepthPointCloud:
         )
         self._table = _HashTable()
         self.max_age = max_age
+        self.point_motion = point_motion
         self.reset()
 
     def reset(self) -> None:
@@ -169,6 +186,7 @@ class DepthPointCloud:
             VoxelCloud(self.voxel_size) if self.max_age is None else TimedVoxelCloud(self.voxel_size, self.max_age)
         )
         self._latest: dict[str, np.ndarray] = {}
+        self._motion = {name: PartMotion() for name in self.cameras} if self.point_motion else {}
 
     def camera_pose(self, name: str, world_from_camera=None) -> np.ndarray:
         """The camera's world pose: given, fixed, or its mount body's pose (robot posed first) times "
@@ -225,7 +243,10 @@ class DepthPointCloud:
         frame was taken, needed with `max_age`."""
         points, keys = self._frame_points_and_keys(name, depth, joint_positions, world_from_camera)
         if self.accumulate:
-            self.seen.add(points, keys, time=time)
+            if self.point_motion:
+                self.seen.add(points, keys, time=time, velocities=self._motion[name].update(points, time))
+            else:
+                self.seen.add(points, keys, time=time)
         else:
             self._latest[name] = points
         return points
@@ -237,6 +258,18 @@ class DepthPointCloud:
             return self.seen.points
         return np.concatenate(list(self._latest.values())) if self._latest else np.zeros((0, 3), np.float32)
 
+    @property
+    def velocities(self) -> np.ndarray:
+        """(len(points), 3) m/s of `points` (`point_motion`): what the latest frames show moving, else 0."""
+        if not self.point_motion:
+            return np.zeros_like(self.points)
+        return self.seen.velocities
+
     def cloud(self, n_points: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """(n_points, 3) cloud and (n_points,) mask: real points first, zero padding marked 0."""
         return fixed_size_cloud(self.points, n_points, rng)
+
+    def cloud_and_velocities(self, n_points: int, rng: np.random.Generator
+                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`cloud` (the same rows for the same generator state) and the rows' velocities."""
+        return fixed_size_cloud_and_velocities(self.points, self.velocities, n_points, rng)

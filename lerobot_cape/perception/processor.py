@@ -19,7 +19,7 @@ import torch
 from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
 from lerobot.processor import ObservationProcessorStep, PolicyProcessorPipeline
 
-from lerobot_cape.constants import OBS_POINT_CLOUD, OBS_POINT_CLOUD_MASK
+from lerobot_cape.constants import OBS_POINT_CLOUD, OBS_POINT_CLOUD_MASK, OBS_POINT_CLOUD_VELOCITY
 from lerobot_cape.perception.camera import PinholeIntrinsics
 from lerobot_cape.perception.depth_cloud import DepthCamera, DepthPointCloud
 from lerobot_cape.perception.filters import KeepOutBox, RobotBodyFilter, TablePlane
@@ -89,6 +89,9 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
     voxel_max_age_s: None (default) keeps every voxel seen since `reset()`; seconds: voxels no frame has seen
         for that long are dropped (`TimedVoxelCloud`, for obstacles that move). A frame's time is the
         observation's `time_key` (s) when given, else the number of frames before it x `frame_period_s`.
+    point_motion: also `observation.point_cloud_velocity` (P, 3), each row's velocity as successive frames show
+        it (`DepthPointCloud(point_motion=True)`, `part_motion.PartMotion`), for a policy with
+        `obstacle_motion=observed`; needs `voxel_max_age_s`.
     """
 
     cameras: list[dict[str, Any]] = field(default_factory=list)
@@ -110,6 +113,7 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
     voxel_max_age_s: float | None = None
     time_key: str | None = None
     frame_period_s: float = 1.0 / 30.0
+    point_motion: bool = False
 
     def __post_init__(self):
         cameras = [camera_from_dict(entry) if isinstance(entry, dict) else entry for entry in self.cameras]
@@ -137,6 +141,7 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
             self.accumulate,
             self.pixel_stride,
             self.voxel_max_age_s,
+            self.point_motion,
         )
         self._template = self._make()
         self.reset()
@@ -181,7 +186,7 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
                  for t in times]
         self._frames += 1
         boxes = per_sample(self.keep_out_key) if self.keep_out_key else [None] * batch_size
-        clouds, masks = [], []
+        clouds, masks, velocities = [], [], []
         for index in range(batch_size):
             state = self._cloud_for(index)
             extra = ()
@@ -203,15 +208,19 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
                     state.add_frame(name, frame, joints[index], pose, time=times[index])
             finally:
                 state.keep_out = saved
-            cloud, mask = state.cloud(self.point_cloud_size, self._rng)
+            cloud, mask, moving = state.cloud_and_velocities(self.point_cloud_size, self._rng)
             clouds.append(cloud)
             masks.append(mask)
+            velocities.append(moving)
         if self.drop_images:
             for name in self._names:
                 observation.pop(f"{OBS_IMAGES}.{name}")
         cloud, mask = np.stack(clouds), np.stack(masks)
         observation[OBS_POINT_CLOUD] = torch.from_numpy(cloud if batched else cloud[0])
         observation[OBS_POINT_CLOUD_MASK] = torch.from_numpy(mask if batched else mask[0])
+        if self.point_motion:
+            moving = np.stack(velocities)
+            observation[OBS_POINT_CLOUD_VELOCITY] = torch.from_numpy(moving if batched else moving[0])
         return observation
 
     def get_config(self) -> dict[str, Any]:
@@ -237,6 +246,7 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
                 "voxel_max_age_s",
                 "time_key",
                 "frame_period_s",
+                "point_motion",
             )
         }
 
@@ -251,6 +261,9 @@ class DepthToPointCloudProcessorStep(ObservationProcessorStep):
         observation[OBS_POINT_CLOUD_MASK] = PolicyFeature(
             type=FeatureType.ENV, shape=(self.point_cloud_size,)
         )
+        if self.point_motion:
+            observation[OBS_POINT_CLOUD_VELOCITY] = PolicyFeature(type=FeatureType.ENV,
+                                                                  shape=(self.point_cloud_size, 3))
         return {**features, PipelineFeatureType.OBSERVATION: observation}
 
 

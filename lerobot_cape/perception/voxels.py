@@ -99,11 +99,24 @@ def fixed_size_cloud(
 
     Returns float32 `(cloud (n_points, 3), mask (n_points,))`; real points come first, in their order.
     """
+    cloud, mask, _ = fixed_size_cloud_and_velocities(points, None, n_points, rng)
+    return cloud, mask
+
+
+def fixed_size_cloud_and_velocities(
+    points: np.ndarray, velocities: np.ndarray | None, n_points: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`fixed_size_cloud` (the same rows for the same generator state) and the points' (n, 3) velocities in
+    the same rows, zero on padding (None: all zero)."""
     points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    velocities = np.zeros_like(points) if velocities is None else np.asarray(velocities, dtype=np.float32)
     if len(points) > n_points:
-        points = points[np.sort(rng.choice(len(points), size=n_points, replace=False))]
+        rows = np.sort(rng.choice(len(points), size=n_points, replace=False))
+        points, velocities = points[rows], velocities[rows]
     cloud = np.zeros((n_points, 3), dtype=np.float32)
     mask = np.zeros(n_points, dtype=np.float32)
+    moving = np.zeros((n_points, 3), dtype=np.float32)
     cloud[: len(points)] = points
     mask[: len(points)] = 1.0
-    return cloud, mask
+    moving[: len(points)] = velocities
+    return cloud, mask, moving

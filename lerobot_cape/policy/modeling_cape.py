@@ -29,7 +29,7 @@ from lerobot_cape.policy.inputs import (
     validate_joints,
     validate_observation,
 )
-from lerobot_cape.policy.motion import ObstacleMotion, PointIdentityMotion, moving_points
+from lerobot_cape.policy.motion import ObstacleMotion, PointIdentityMotion, moving_points, observed_velocities
 from lerobot_cape.policy.planning import (
     EscalationLadder,
     GuidedDenoiser,
@@ -118,7 +118,7 @@ class CapePolicy(PreTrainedPolicy):
 
     def reset(self) -> None:
         self._history: deque[Tensor] = deque(maxlen=self.config.history_length)
-        self._motion = PointIdentityMotion() if self.config.obstacle_motion != "none" else None
+        self._motion = PointIdentityMotion() if self.config.obstacle_motion.startswith("point_identity") else None
         check = self.model.prior_quality_check()
         self._planner = RecedingHorizonPlanner(
             method=self.config.planner,
@@ -302,12 +302,14 @@ class CapePolicy(PreTrainedPolicy):
         context = TaskContext(start=state, goal=goal, history=torch.stack(list(history), dim=1))
         joints = validate_joints(batch, len(state)).to(dtype) if self.config.arm_links else None
         return context, PointCloud(points=cloud, mask=mask, arm_joints=joints,
-                                   motion=self._obstacle_motion(cloud, mask, since_last_call))
+                                   motion=self._obstacle_motion(batch, cloud, mask, since_last_call))
 
-    def _obstacle_motion(self, cloud: Tensor, mask: Tensor, since_last_call: Tensor | list | None
-                         ) -> ObstacleMotion | None:
+    def _obstacle_motion(self, batch: dict[str, Tensor], cloud: Tensor, mask: Tensor,
+                         since_last_call: Tensor | list | None) -> ObstacleMotion | None:
         """The cloud's moving points and velocities (`obstacle_motion`), None when off or nothing moves. The
         time since the previous observation is a control period per state the history gained."""
+        if self.config.obstacle_motion == "observed":
+            return moving_points(self.config, mask, observed_velocities(batch, mask).to(cloud))
         if self._motion is None:
             return None
         if since_last_call is None:

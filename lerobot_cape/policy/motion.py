@@ -5,7 +5,9 @@ observation's cloud, row for row: for a cloud whose rows are tracked surface poi
 regime carries fixed samples with each obstacle; a motion-capture or object-model pipeline does the same),
 the difference of a row over the time between the two observations is that point's velocity. A row that
 was padding in either cloud, or moved slower than `min_speed`, is static. It does not apply to a camera's
-cloud, whose rows are new points every frame (there it would read noise as motion).
+cloud, whose rows are new points every frame (there it would read noise as motion). For a camera's cloud,
+`obstacle_motion = "observed"` reads the velocities the camera pipeline estimated instead
+(`observation.point_cloud_velocity`, one per row; `lerobot_cape.perception.part_motion`).
 
 The collision cost then checks each waypoint against where the points will be when the arm gets there
 (time-indexed guidance): waypoint j of a plan, j control periods after the observation, meets the moving
@@ -22,7 +24,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-OBSTACLE_MOTIONS = ("none", "point_identity", "point_identity_keep_now")
+OBSTACLE_MOTIONS = ("none", "point_identity", "point_identity_keep_now", "observed")
 
 
 def validate_motion_settings(obstacle_motion: str, motion_horizon_s: float, control_period_s: float,
@@ -74,6 +76,23 @@ class PointIdentityMotion:
         self._points = torch.where(same_time, self._points, points)
         self._mask = torch.where(same_time.view(-1, 1), self._mask, mask)
         return self._velocities.clone()
+
+
+def observed_velocities(batch: dict, mask: Tensor) -> Tensor:
+    """A batch's `observation.point_cloud_velocity` (B, P, 3) m/s, checked by name, zero on padding rows."""
+    from lerobot_cape.constants import OBS_POINT_CLOUD_VELOCITY
+
+    form = f"({mask.shape[0]}, {mask.shape[1]}, 3)"
+    velocities = batch.get(OBS_POINT_CLOUD_VELOCITY)
+    if velocities is None:
+        raise ValueError(f"{OBS_POINT_CLOUD_VELOCITY}: expected a tensor of shape {form} with obstacle_motion "
+                         f"'observed' (the env's or the depth step's point_cloud_velocity), got no such key")
+    if not isinstance(velocities, Tensor) or tuple(velocities.shape) != (*mask.shape, 3):
+        shape = tuple(velocities.shape) if isinstance(velocities, Tensor) else type(velocities).__name__
+        raise ValueError(f"{OBS_POINT_CLOUD_VELOCITY}: expected a tensor of shape {form}, got {shape}")
+    if not torch.isfinite(velocities).all():
+        raise ValueError(f"{OBS_POINT_CLOUD_VELOCITY}: expected finite values (m/s), got NaN or inf")
+    return torch.where(mask.bool().unsqueeze(-1), velocities.to(mask.device), 0.0)
 
 
 @dataclass

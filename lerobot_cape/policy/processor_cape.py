@@ -27,6 +27,7 @@ from lerobot_cape.constants import (
     OBS_JOINTS,
     OBS_POINT_CLOUD,
     OBS_POINT_CLOUD_MASK,
+    OBS_POINT_CLOUD_VELOCITY,
     OBS_STATE,
 )
 from lerobot_cape.policy.configuration_cape import CapeConfig
@@ -53,7 +54,7 @@ class ObservationToTensorStep(ObservationProcessorStep):
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
         converted = dict(observation)
-        for key in (OBS_STATE, OBS_GOAL, OBS_POINT_CLOUD, OBS_POINT_CLOUD_MASK, OBS_JOINTS):
+        for key in (OBS_STATE, OBS_GOAL, OBS_POINT_CLOUD, OBS_POINT_CLOUD_MASK, OBS_JOINTS, OBS_POINT_CLOUD_VELOCITY):
             value = observation.get(key)
             if value is None or isinstance(value, torch.Tensor):
                 continue
@@ -105,7 +106,8 @@ class AddCapeBatchDimensionStep(ObservationProcessorStep):
     AddBatchDimensionProcessorStep does for `observation.state` (it does not know these keys)."""
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
-        unbatched_ndim = {OBS_GOAL: 1, OBS_POINT_CLOUD: 2, OBS_POINT_CLOUD_MASK: 1, OBS_JOINTS: 1}
+        unbatched_ndim = {OBS_GOAL: 1, OBS_POINT_CLOUD: 2, OBS_POINT_CLOUD_MASK: 1, OBS_JOINTS: 1,
+                          OBS_POINT_CLOUD_VELOCITY: 2}
         return {
             key: value.unsqueeze(0) if key in unbatched_ndim and value.ndim == unbatched_ndim[key] else value
             for key, value in observation.items()

@@ -142,3 +142,18 @@ def test_a_moving_margin_reaches_the_chunks_motion_and_needs_obstacle_motion(sto
     with pytest.raises(ValueError, match=r"moving_margin: expected metres in \[0, 1\), got 1.5"):
         CapeDPGuidanceConfig.from_diffusion_config(_tiny_diffusion_config(), obstacle_motion="point_identity",
                                                    moving_margin=1.5)
+
+
+def test_with_observed_motion_the_chunk_meets_the_camera_pipelines_velocities(stock_policy):
+    guided = _guided(stock_policy, guidance_scale=1.0, guidance_space="metric", chi=25,
+                     obstacle_motion="observed", motion_horizon_s=1.0)
+    guided.reset()
+    points, mask = torch.tensor([[[0.5, 0.0, 0.1], [0.3, 0.3, 0.1]]]), torch.ones(1, 2)
+    batch = {**_batch(points, mask), "observation.point_cloud_velocity": torch.tensor([[[0.2, 0.0, 0.0], [0.0, 0.0, 0.0]]])}
+    guided.observe_obstacles(batch)
+    _chunk(guided, batch, torch.randn(1, 16, 9, generator=torch.Generator().manual_seed(1)))
+    motion = guided.diffusion.point_cloud.motion
+    assert motion.moving.tolist() == [[True, False]]
+    torch.testing.assert_close(motion.velocities, batch["observation.point_cloud_velocity"])
+    with pytest.raises(ValueError, match=r"observation.point_cloud_velocity: expected a tensor of shape \(1, 2, 3\)"):
+        guided.observe_obstacles(_batch(points, mask))

@@ -73,6 +73,10 @@ def test_straight_motion_into_the_concept_wall_is_a_collision_and_ends_the_episo
     assert info["min_clearance"] <= 0.0
     (record,) = read_metrics(tmp_path / "m.jsonl")
     assert record["outcome"] == "collision" and record["hand_collision"] == info["hand_collision"]
+    # The record names what the straight line met: some of Env1's pyramid, all static.
+    touched = info["collision_obstacles"]
+    assert touched == record["collision_obstacles"] and touched and max(touched) < len(env.unwrapped.layout.obstacles)
+    assert not info["moving_collision"] and not record["moving_collision"]
     env.close()
 
 
@@ -157,7 +161,8 @@ def test_metrics_file_gets_one_line_per_episode_with_every_field_and_rates_sum_t
     assert set(records[0]) == {
         "scene", "regime", "layout", "initial_pose", "seed", "outcome", "steps", "path_length",
         "turning_angle", "mean_squared_jerk", "min_clearance", "hand_collision", "ik_unreachable_steps",
-        "torque_limited_steps", "velocity_limited_steps", "acceleration_limited_steps",
+        "torque_limited_steps", "velocity_limited_steps", "acceleration_limited_steps", "collision_obstacles",
+        "moving_collision",
     }
     assert [r["steps"] for r in records] == [2, 2, 1]
     assert all(r["outcome"] == "not_completed" for r in records)

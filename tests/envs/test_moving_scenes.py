@@ -169,6 +169,8 @@ def test_a_moving_obstacle_that_slides_into_the_held_arm_is_a_collision(monkeypa
         if terminated:
             break
     assert info["outcome"] == "collision"
+    # The record says which obstacle: the moving one, numbered after the static clutter.
+    assert info["collision_obstacles"] == [len(layout.obstacles)] and info["moving_collision"]
     # The arm held still (the obstacle is kinematic and pushed it, not the reverse): the obstacle is on its line.
     geom = env.model.geom(f"obstacle_{len(layout.obstacles)}").id
     assert np.allclose(env.data.geom_xpos[geom], into.position(env.data.time), atol=1e-9)

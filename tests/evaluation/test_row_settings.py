@@ -136,17 +136,21 @@ def test_a_rows_own_replan_period_holds_in_both_regimes_and_only_capes_moving_sc
         assert "moving_escalation" not in cape, cell.task  # a no-op where nothing moves: names kept
 
 
-def test_cape_keeps_its_plans_without_the_ladder_and_a_wider_berth_while_points_move_on_the_full_moving_scenes_only():
+def test_cape_keeps_its_plans_without_the_ladder_and_a_wider_berth_while_points_move_on_the_moving_scenes_only():
     for task in MOVING_TASKS:
         cape = method_settings("CAPE", task)
-        wrist = task.endswith("_wrist")  # no motion read there
-        assert cape.get("moving_escalation", True) is wrist, task
-        assert cape.get("moving_margin", 0.0) == (0.0 if wrist else 0.04), task
+        assert cape["moving_escalation"] is False and cape["moving_margin"] == 0.04, task
+        assert (cape["moving_m"], cape["moving_delta"]) == (1, 4), task
+        # The motion: read from the full cloud's tracked rows, or as the wrist camera's frames show it.
+        assert cape["obstacle_motion"] == ("observed" if task.endswith("_wrist") else "point_identity"), task
         for method in METHODS:
             if method != "CAPE":
-                assert not {"moving_escalation", "moving_margin"} & set(method_settings(method, task)), (method, task)
+                settings = method_settings(method, task)
+                assert not {"moving_escalation", "moving_margin"} & set(settings), (method, task)
+                assert settings.get("obstacle_motion") != "observed", (method, task)
     for cell in TABLE_CELLS:  # a no-op where nothing moves: Table I's names kept
-        assert "moving_margin" not in method_settings("CAPE", cell.task), cell.task
+        assert not {"moving_margin", "moving_escalation"} & set(method_settings("CAPE", cell.task)), cell.task
+        assert method_settings("CAPE", cell.task).get("obstacle_motion") != "observed", cell.task
 
 
 def test_under_the_wrist_camera_cape_and_mpd_refine_drop_the_ladder_only_in_jobs_that_charge_latency(

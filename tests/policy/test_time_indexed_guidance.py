@@ -115,7 +115,7 @@ def test_waypoint_steps_count_periods_from_waypoint_zero_for_every_sphere():
 
 
 @pytest.mark.parametrize(("field", "value", "expected"), [
-    ("obstacle_motion", "optical_flow", "obstacle_motion: expected one of ('none', 'point_identity', 'point_identity_keep_now'), got 'optical_flow'"),
+    ("obstacle_motion", "optical_flow", "obstacle_motion: expected one of ('none', 'point_identity', 'point_identity_keep_now', 'observed'), got 'optical_flow'"),
     ("motion_horizon_s", 0.0, "motion_horizon_s: expected a finite number of seconds > 0, got 0.0"),
     ("control_period_s", float("inf"), "control_period_s: expected a finite number of seconds > 0, got inf"),
     ("moving_margin", -0.01, "moving_margin: expected metres in [0, 1), got -0.01"),
@@ -186,3 +186,31 @@ def test_the_policy_reads_velocities_per_control_period_in_select_action_and_per
         static.select_action(preprocessor(dict(observation)))
         static.select_action(preprocessor(_slid(observation, 0.01)))
     assert seen[-1] is None
+
+
+def test_with_observed_motion_the_policy_takes_the_camera_pipelines_velocities_and_refuses_a_batch_without(
+        make_policy, tiny_dataset_stats):
+    seen = []
+    policy = make_policy(obstacle_motion="observed", moving_margin=0.02)
+    original = policy._planner.next_target
+    policy._planner.next_target = lambda context, cloud: (seen.append(cloud.motion), original(context, cloud))[1]
+    preprocessor, _ = make_cape_pre_post_processors(policy.config, dataset_stats=tiny_dataset_stats)
+    observation = task_in_workspace(tiny_dataset_stats)
+    observation["observation.point_cloud_mask"][:, -4:] = 0.0  # padding rows
+    velocities = torch.zeros_like(observation["observation.point_cloud"])
+    velocities[:, :8, 1] = 0.2
+    velocities[:, -4:, 0] = 5.0  # on padding: ignored
+    with torch.inference_mode():
+        policy.select_action(preprocessor({**observation, "observation.point_cloud_velocity": velocities}))
+    # From the first call on (nothing to wait for): the rows the pipeline saw moving, padding left out.
+    assert seen[0].moving[0].sum() == 8 and seen[0].margin == 0.02
+    torch.testing.assert_close(seen[0].velocities[0, :8], torch.tensor([[0.0, 0.2, 0.0]]).expand(8, 3))
+    assert not seen[0].velocities[0, 8:].any()
+    key = "observation.point_cloud_velocity"
+    for bad, expected in (
+        ({}, f"{key}: expected a tensor of shape (1, 256, 3) with obstacle_motion 'observed'"),
+        ({key: velocities[:, :10]}, f"{key}: expected a tensor of shape (1, 256, 3), got (1, 10, 3)"),
+        ({key: torch.full_like(velocities, float("nan"))}, f"{key}: expected finite values (m/s), got NaN or inf"),
+    ):
+        with pytest.raises(ValueError, match=re.escape(expected)), torch.inference_mode():
+            policy.select_action(preprocessor({**observation, **bad}))
