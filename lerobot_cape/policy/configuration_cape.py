@@ -170,8 +170,9 @@ class CapeConfig(PreTrainedConfig):
 
     # --- Beyond the paper: moving obstacles (time-indexed guidance, `lerobot_cape.policy.motion`) ---
     # "none" (the paper's static cost) or "point_identity": each cloud row's velocity from the previous
-    # cloud's same row (tracked surface points only, not a camera's cloud); each waypoint is then checked
-    # against where the points will be when the arm gets there.
+    # cloud's same row (tracked surface points only, not a camera's cloud); or "observed": the velocities a
+    # camera pipeline estimated, `observation.point_cloud_velocity` (`lerobot_cape.perception.part_motion`).
+    # Each waypoint is then checked against where the points will be when the arm gets there.
     obstacle_motion: str = "none"
     # Seconds the moving points are extrapolated at most (linearly: an obstacle that turns is not predicted).
     motion_horizon_s: float = 1.0
