@@ -48,7 +48,7 @@ class EpisodeMetrics:
     velocity_limited_steps: int = 0
     acceleration_limited_steps: int = 0
     # the obstacles the first contact touched (layout indices; a moving scene's moving ones after its static
-    # ones) and whether one of them moves; empty and False without a collision, and in records made before
+    # ones) and whether one of them moves; empty and False without a collision (and in older records)
     collision_obstacles: list[int] = field(default_factory=list)
     moving_collision: bool = False
 

@@ -163,7 +163,8 @@ LIMITED_REGIME_ROW_SETTINGS: dict[str, dict] = {"CAPE": RTC_WITHOUT_LADDER, "MPD
 # crossing 41 -> 58, late 57 -> 68; with none 51 -> 71, 64 -> 82. MPD+Refine and DP+Guidance, given the same
 # reading on the same episodes at their own latency, moved within chance or not at all (MPD+Refine crossing 9 -> 7,
 # late 12 -> 13; DP+Guidance 5 -> 5, 10 -> 10, no episode changed), and MPD plans once, from the first frame, where
-# no velocity is known yet: theirs stay without it. On the static scenes there is no time window, so no estimate: Table I is unchanged.
+# no velocity is known yet: theirs stay without it. The static scenes have no time window, so no estimate: Table I
+# is unchanged.
 OBSERVED_MOTION: dict = {"obstacle_motion": "observed", "motion_horizon_s": 1.0}
 LIMITED_REGIME_MOVING_ROW_SETTINGS: dict[str, dict] = {
     "CAPE": {**OBSERVED_MOTION, **CAPE_SCHEDULE, **CAPE_MOVING_LADDER, **CAPE_MOVING_MARGIN},

@@ -15,8 +15,11 @@ they were. Then velocity = displacement / time between the frames, kept between 
 Measured on the wrist camera of 20 crossing validation episodes (380 frames, against the obstacles' true
 motion): 75 % of the points on a moving obstacle get a velocity, 2.6 % of the others do (without the
 improvement test 86 % and 11 %); the velocities given are 0.074 m/s off on average (the obstacles move at
-0.2 m/s on average): nearest-point registration converges slowly along flat faces, so it tends to tell less
-than the motion. Point-to-plane registration (normals from the previous frame) was tried: 0.128 m/s off.
+0.2 m/s on average), from a tail of poorly registered parts: the median speed is 0.99 of the true one
+(quartiles 0.90-1.03) and the median direction 8 degrees off, but one in ten is more than 40 degrees off. On a
+regular grid moving along a flat face, nearest-point registration converges slowly and tells less than the
+motion (tests/perception/test_part_motion.py). Point-to-plane registration (normals from the previous frame)
+was tried: 0.128 m/s off; 30 iterations instead of 10: 0.085.
 Translation only: an obstacle that turns is followed frame by frame; a face seen alone moving along itself
 shows no motion (nothing in the frame tells). About 8-20 ms a frame on this machine (the 96 x 96 wrist view).
 
