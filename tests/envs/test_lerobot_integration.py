@@ -104,3 +104,28 @@ def test_lerobot_eval_runs_two_episodes_with_async_envs_and_writes_videos_and_me
     records = read_metrics(metrics)
     assert sorted(r["seed"] for r in records) == [0, 1]
     assert {r["regime"] for r in records} == {"wrist"}
+
+
+@pytest.mark.slow
+def test_lerobot_eval_hands_a_policy_with_observed_motion_the_wrist_cameras_point_velocities(tmp_path):
+    checkpoint = tmp_path / "policy"
+    _tiny_cape_checkpoint(checkpoint)
+
+    def lerobot_eval(*extra):
+        command = [
+            os.path.join(os.path.dirname(sys.executable), "lerobot-eval"),
+            f"--policy.path={checkpoint}", "--policy.device=cpu", "--policy.obstacle_motion=observed",
+            "--env.type=panda_clutter", "--env.task=crossing_wrist", "--env.max_episode_steps=4",
+            "--env.render_height=96", "--env.render_width=128", "--eval.n_episodes=1", "--eval.batch_size=1",
+            "--seed=0", f"--output_dir={tmp_path / ('eval' + str(len(extra)))}", *extra,
+        ]
+        return subprocess.run(command, capture_output=True, text=True, timeout=300,
+                              env={**os.environ, "HF_HUB_OFFLINE": "1"})
+
+    result = lerobot_eval("--env.point_cloud_velocity=true")
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert json.loads((tmp_path / "eval1" / "eval_info.json").read_text())["overall"]["n_episodes"] == 1
+    # Without the env's velocities the policy refuses by the key's name, not with a shape error deep inside.
+    missing = lerobot_eval()
+    assert missing.returncode != 0
+    assert "observation.point_cloud_velocity: expected a tensor of shape (1, 2048, 3) with obstacle_motion" in missing.stderr
