@@ -106,7 +106,14 @@ MOVING_SCENES_ONLY: tuple[str, ...] = (*CAPE_MOVING_LADDER, *CAPE_MOVING_MARGIN)
 # episodes (at its own modelled latency, paired) it went Env3 wrist 50 -> 54 (4 only with it, none only without),
 # crossing wrist 9 -> 9 (1 / 1), late wrist 12 -> 12 (no episode changed), so its row takes it too.
 RTC_WITHOUT_LADDER: dict = {"rtc_escalation": False}
-LATENCY_ONLY: tuple[str, ...] = (*RTC_WITHOUT_LADDER,)
+# And under the wrist camera it makes its first plan alone, not best of 4: that plan is made while the arm holds
+# still (0.26 s modelled for 4, 0.12 s for one) and the obstacles move on, and every later plan refines it.
+# Validation at its own modelled latency (the full run's training, 100 episodes per cell, paired, with the rows'
+# other settings): crossing wrist 57 -> 69 (15 episodes only with it succeeded, 3 only without), late wrist
+# 69 -> 75 (9 / 3), Env3 wrist 86 -> 87 (3 / 2) (docs/beyond_the_paper.md, "One first plan under real-time
+# chunking"). Like the switch above it acts only in `predict_action_chunk`.
+RTC_ONE_FIRST_PLAN: dict = {"rtc_plan_candidates": 1}
+LATENCY_ONLY: tuple[str, ...] = (*RTC_WITHOUT_LADDER, *RTC_ONE_FIRST_PLAN)
 # Only its switch is: its still-cloud m 2, delta 2 are the paper's, which the limited regime keeps anyway (and
 # another row's m, OMPL's below, holds in both regimes).
 FULL_REGIME_ONLY = (*FULL_REGIME_ONLY, "moving_m", "moving_delta", *CAPE_MOVING_LADDER, *CAPE_MOVING_MARGIN)
@@ -155,7 +162,8 @@ ORACLE = "OMPL oracle"
 REALTIME_ANCHORS: dict[str, dict] = {ORACLE: {"planner": "ompl_oracle"}}
 ROWS: dict[str, dict] = {**METHODS, **REALTIME_ANCHORS}  # every row any study may name
 # What a row adds under the wrist camera (the limited regime) of its own, beyond `LIMITED_REGIME_INFERENCE`.
-LIMITED_REGIME_ROW_SETTINGS: dict[str, dict] = {"CAPE": RTC_WITHOUT_LADDER, "MPD+Refine": RTC_WITHOUT_LADDER}
+LIMITED_REGIME_ROW_SETTINGS: dict[str, dict] = {"CAPE": {**RTC_WITHOUT_LADDER, **RTC_ONE_FIRST_PLAN},
+                                                "MPD+Refine": RTC_WITHOUT_LADDER}
 # Under the wrist camera on the moving scenes CAPE reads the obstacles' motion as the camera's frames show it
 # (`perception.part_motion`: each frame's parts registered against the previous frame; the env's
 # `point_cloud_velocity`), with the full regime's moving-point options. Validation (the full run's training, 100

@@ -886,7 +886,9 @@ def results_document(results: dict, source: str) -> str:
         f"{settings.get('train', {}).get('seed', '?')} (CAPE) and {settings.get('train_dp', {}).get('seed', '?')} "
         f"(Diffusion Policy), {settings.get('train', {}).get('steps', '?')} steps; evaluation episodes "
         f"(= sampler seeds) {', '.join(map(str, seeds))}.",
-        f"- Machine: {run.get('machine', '?')}; stage times summed {run.get('wall_time_s', '?')} s (stages that ran "
+        f"- Machine: {run.get('machine', '?')}"
+        + (f" ({', '.join(f'{k} {v}' for k, v in run['packages'].items())})" if run.get("packages") else "")
+        + f"; stage times summed {run.get('wall_time_s', '?')} s (stages that ran "
         f"side by side each counted whole)"
         + (f", {run['this_invocation_s']} s of wall clock in its last invocation." if "this_invocation_s" in run
            else "."),

@@ -962,12 +962,45 @@ def prepare_checkpoints(config: dict, out: Path, jobs: list[Job], clock: StageCl
     return policy_path, dp_paths, [j for j in jobs if j not in dp_jobs or job_dp_chunk(j) in dp_paths]
 
 
+# The packages an episode's floating point depends on: a rerun on another machine or after an upgrade may end an
+# episode a step apart (the same commit, 16 of 20 crossing (Limited) episodes identical on a new machine),
+# so each invocation names what it ran on.
+RUN_PACKAGES: tuple[str, ...] = ("lerobot_policy_cape", "lerobot", "torch", "mujoco", "mink", "ompl", "numpy")
+
+
+def software_and_machine() -> dict:
+    """The versions of `RUN_PACKAGES` and the machine this process runs on, for the run's records."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    def installed(name: str) -> str | None:
+        try:
+            return version(name)
+        except PackageNotFoundError:
+            return None
+
+    return {"packages": {name: installed(name) for name in RUN_PACKAGES},
+            "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, {_cpu_model()}, "
+                       f"Python {platform.python_version()}"}
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "CPU model unknown"
+
+
 def log_invocation(out: Path, command: str) -> list[dict]:
-    """Appends this invocation (its command, commit and start) to `out`/invocations.jsonl; returns them all."""
+    """Appends this invocation (its command, commit, start, packages and machine) to `out`/invocations.jsonl;
+    returns them all."""
     path = out / INVOCATIONS
     with path.open("a") as log:
         log.write(json.dumps({"command": command, "commit": source_commit(),
-                              "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}) + "\n")
+                              "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                              **software_and_machine()}) + "\n")
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
@@ -1081,6 +1114,7 @@ def main(argv: list[str] | None = None) -> None:
         "dp_policy_paths": {f"horizon {c[0]}, n_action_steps {c[1]}": str(p) for c, p in dp_paths.items() if c},
         "commit": source_commit(),
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.platform()}",
+        "packages": software_and_machine()["packages"],  # this invocation's; earlier ones' are in `invocations`
         # Every stage's own time, summed over the invocations that ran it (a resumed run reuses stages).
         **stages,
         # The stages' times summed (the key's name kept for older results): more than the clock showed where

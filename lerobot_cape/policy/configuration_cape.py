@@ -195,6 +195,10 @@ class CapeConfig(PreTrainedConfig):
     # lengthens the committed prefix of every call after it, and the first plan's climb holds the arm still for
     # longer. `select_action` (the simulation pausing while the planner thinks) is not affected.
     rtc_escalation: bool = True
+    # K of a plan from noise under real-time chunking (None: `plan_candidates`). The first plan is made while the
+    # arm holds still, so under a wrist camera best of 4 costs its hold time (0.26 s modelled, against 0.12 s for
+    # one plan) while the obstacles move on; later plans refine (CAPE) and are unaffected (docs/configuration.md).
+    rtc_plan_candidates: int | None = None
 
     # --- Execution: how the network runs ---
     # At inference the U-Net runs as a TorchScript trace (`unet.TracedUNet`): the same outputs bit for bit,
@@ -261,6 +265,11 @@ class CapeConfig(PreTrainedConfig):
             raise ValueError(f"arm_margin: expected a margin >= 0 m, got {self.arm_margin!r}")
         validate_motion_settings(self.obstacle_motion, self.motion_horizon_s, self.control_period_s, self.moving_margin)
         self._validate_moving_schedule()
+        if self.rtc_plan_candidates is not None and (
+                isinstance(self.rtc_plan_candidates, bool) or not isinstance(self.rtc_plan_candidates, int)
+                or self.rtc_plan_candidates < 1):
+            raise ValueError(f"rtc_plan_candidates: expected an integer >= 1, or null for plan_candidates, got "
+                             f"{self.rtc_plan_candidates!r}")
         for name in ("plan_candidates", "escalation_candidates", "prior_check_waypoints",
                      "prior_check_points_per_segment"):
             value = getattr(self, name)

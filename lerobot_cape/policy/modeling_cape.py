@@ -132,6 +132,7 @@ class CapePolicy(PreTrainedPolicy):
             rtc_escalation=self.config.rtc_escalation,
             prior_resampling=self.config.prior_resampling,
             plan_candidates=self.config.plan_candidates,
+            rtc_plan_candidates=self.config.rtc_plan_candidates,
             check=check,
             ladder=self.model.escalation_ladder(check),
             first_plan_wall_times=self.first_plan_wall_times,
@@ -370,7 +371,8 @@ class CapePolicy(PreTrainedPolicy):
             f"| safety margin | {c.safety_margin} m |\n"
             f"| collision geometry | `{c.collision_geometry}` |\n"
             f"| arm links in the cost | {c.arm_links} (margin {c.arm_margin} m) |\n"
-            f"| plans from noise, best of K | {c.plan_candidates} |\n"
+            f"| plans from noise, best of K | {c.plan_candidates}"
+            f"{'' if c.rtc_plan_candidates is None else f' ({c.rtc_plan_candidates} under real-time chunking)'} |\n"
             f"| prior-quality check | {_check_summary(c)} |\n"
             f"| obstacle motion | `{c.obstacle_motion}` (extrapolated up to {c.motion_horizon_s} s, "
             f"{c.control_period_s} s per waypoint) |\n"

@@ -418,6 +418,7 @@ class RecedingHorizonPlanner:
             kept as denoised, and the call records 0 rungs).
         rtc_escalation: whether the ladder runs under real-time chunking (`next_chunk`; False: each plan kept
             as denoised, 0 rungs), where one slow call sets every later call's delay and the first holds the arm.
+        rtc_plan_candidates: K of the plans from noise in `next_chunk` (None: `plan_candidates`).
     """
 
     method: str
@@ -439,6 +440,7 @@ class RecedingHorizonPlanner:
     moving_delta: int | None = None
     moving_escalation: bool = True
     rtc_escalation: bool = True
+    rtc_plan_candidates: int | None = None
     # The m of the last observation's schedule: how many waypoints of the current plan run before the next call.
     current_m: int | None = None
 
@@ -486,7 +488,8 @@ class RecedingHorizonPlanner:
             tau = refine_with_committed_prefix(self.denoiser, prefix, delta, context, point_cloud)
         else:
             prefix = CommittedPrefix(prefix.waypoints)  # a plan from noise has no prior to re-noise
-            tau = self._from_noise(context, point_cloud, prefix)
+            k = self.plan_candidates if self.rtc_plan_candidates is None else self.rtc_plan_candidates
+            tau = self._from_noise(context, point_cloud, prefix, candidates=k)
         rungs = self.first_plan_rungs if first else self.refinement_rungs
         tau = self._escalated(tau, rungs, context, point_cloud, tau_prior=None, executed=m, prefix=prefix,
                               escalate=self.rtc_escalation)
@@ -531,18 +534,21 @@ class RecedingHorizonPlanner:
         return CommittedPrefix(torch.stack(waypoints), prior)
 
     def _from_noise(
-        self, context: TaskContext, point_cloud: PointCloud, prefix: CommittedPrefix | None = None
+        self, context: TaskContext, point_cloud: PointCloud, prefix: CommittedPrefix | None = None,
+        candidates: int | None = None,
     ) -> Tensor:
+        """A plan from Gaussian noise, best of `candidates` (None: `plan_candidates`) by the check's cost."""
         clamp_goal = self.method != "dp_guidance"
         committed = None if prefix is None else prefix.waypoints
-        if self.plan_candidates == 1:
+        candidates = self.plan_candidates if candidates is None else candidates
+        if candidates == 1:
             return initial_planning(self.denoiser, context, point_cloud, self.horizon, clamp_goal=clamp_goal,
                                     committed=committed)
-        candidates = batched_candidates(
-            self.denoiser, context, point_cloud, self.plan_candidates, self.denoiser.schedule.num_diffusion_steps,
+        plans = batched_candidates(
+            self.denoiser, context, point_cloud, candidates, self.denoiser.schedule.num_diffusion_steps,
             self.horizon, clamp_goal=clamp_goal, prefix=prefix,
         )
-        return best_of_candidates(candidates, self.check, point_cloud)
+        return best_of_candidates(plans, self.check, point_cloud)
 
     def _escalated(
         self,

@@ -124,3 +124,8 @@ def test_adopted_records_bring_the_invocations_that_made_them_each_once_in_order
     invocations = [json.loads(line) for line in (out / INVOCATIONS).read_text().splitlines()]
     assert invocations[:2] == earlier and len(invocations) == 3
     assert invocations[2]["command"] == "cape-reproduce --full --adopt-records carried"
+    # and names the software it ran on, so a record that differs on another machine can be traced
+    from importlib.metadata import version
+    assert invocations[2]["packages"]["mujoco"] == version("mujoco")
+    assert invocations[2]["packages"]["torch"] == version("torch")
+    assert "CPU cores" in invocations[2]["machine"]

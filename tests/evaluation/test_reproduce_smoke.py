@@ -124,6 +124,9 @@ def test_a_rerun_reuses_finished_stages_and_keeps_the_results(smoke_results):
     assert len(run_after["invocations"]) == len(run_before["invocations"]) + 1
     assert run_after["invocations"][:-1] == run_before["invocations"]
     assert run_after["invocations"][-1]["command"].endswith(f"--out {smoke_results}")
+    # with the software it ran on (an episode may end a step apart under another MuJoCo or torch)
+    from importlib.metadata import version
+    assert run_after["packages"]["mujoco"] == run_after["invocations"][-1]["packages"]["mujoco"] == version("mujoco")
 
 
 def _realtime_records(results: Path) -> list[dict]:

@@ -168,6 +168,18 @@ def test_under_the_wrist_camera_cape_and_mpd_refine_drop_the_ladder_only_in_jobs
     assert "rtc_escalation" not in checkpoint_inference(main_job_config)
 
 
+def test_under_the_wrist_camera_cape_makes_one_first_plan_only_in_jobs_that_charge_latency(main_job_config):
+    jobs = plan_jobs(json.loads(resolve_config("reproduce_full").read_text()))
+    for job in jobs:
+        expected = job.method == "CAPE" and bool(job.latency) and job.task.endswith("_wrist")
+        assert (job.settings.get("rtc_plan_candidates") == 1) is expected, job.name
+        # best of 4 everywhere else: the paused simulation's plans and the full regime's chunks
+        if job.method == "CAPE":
+            assert job.settings["plan_candidates"] == 4, job.name
+    assert not any("rtc_plan_candidates" in j.name for j in jobs if not j.latency)
+    assert "rtc_plan_candidates" not in checkpoint_inference(main_job_config)
+
+
 def test_each_dp_row_runs_its_sweeps_chunk_and_strength_on_its_own_training(main_job_config, tiny_dp_row_checkpoints,
                                                                              tiny_dp_checkpoint, tmp_path):
     # docs/sweeps.md, the DP sweep: DP (16, 8); DP+Guidance (32, 16) at strength 0.2, above the run's shared 0.05.

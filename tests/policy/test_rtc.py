@@ -161,6 +161,35 @@ def test_without_rtc_escalation_no_chunk_climbs_the_ladder_and_select_action_sti
     assert paused.refinement_rungs == [1, 1]
 
 
+@pytest.mark.parametrize("planner", ["cape", "mpd_refine"])
+def test_rtc_plan_candidates_sets_k_of_the_chunks_plans_from_noise_and_select_action_keeps_plan_candidates(
+        make_policy, tiny_dataset_stats, planner):
+    policy = make_policy(planner=planner, plan_candidates=4, rtc_plan_candidates=1)
+    T, observation = policy.config.num_diffusion_steps, task_in_workspace(tiny_dataset_stats)
+    rows = []
+    with torch.inference_mode():
+        chunk = None
+        for _ in range(2):
+            before = work.snapshot()
+            chunk = _chunk(policy, observation, 1, None if chunk is None else chunk[0, 2:12].clone())
+            rows.append(work.since(before).get("network_rows", 0))
+    # The first plan is one plan from noise (T single-row passes); MPD+Refine's re-plan too, CAPE's refines.
+    assert rows == [T, T if planner == "mpd_refine" else policy.config.delta]
+    # The simulation that pauses while the planner thinks draws its best of 4.
+    paused = make_policy(planner=planner, plan_candidates=4, rtc_plan_candidates=1)
+    preprocessor, _ = make_cape_pre_post_processors(paused.config, dataset_stats=tiny_dataset_stats)
+    before = work.snapshot()
+    with torch.inference_mode():
+        paused.select_action(preprocessor(dict(observation)))
+    assert work.since(before)["network_rows"] == 4 * T
+
+
+@pytest.mark.parametrize("value", [0, -1, 1.5, True, "1"])
+def test_a_bad_rtc_plan_candidates_is_refused_by_name(value):
+    with pytest.raises(ValueError, match="rtc_plan_candidates: expected an integer >= 1, or null"):
+        CapeConfig(rtc_plan_candidates=value)
+
+
 def test_a_bad_rtc_escalation_is_refused_by_name():
     with pytest.raises(ValueError, match="rtc_escalation: expected true or false, got 'no'"):
         CapeConfig(rtc_escalation="no")
