@@ -249,7 +249,9 @@ class SphereCollisionCost:
         arm_links: bool = False,
         arm_margin: float = 0.015,
         first_step: int = 0,
+        points_per_segment: int = 1,
     ):
+        self.points_per_segment = points_per_segment
         self.offsets, self.radii = end_effector_spheres(geometry, sphere_radius)
         self.placed = _Placed()
         self._at_tcp = self.offsets.shape[0] == 1 and not self.offsets.any()  # the paper's sphere
@@ -267,15 +269,17 @@ class SphereCollisionCost:
     def __call__(self, tau: Tensor, point_cloud: PointCloud) -> Tensor:
         """(B, N, d) normalised trajectories -> (B,) cost in metres."""
         poses = None if self.geometry == "sphere" and self.arm is None else self.poses_in_world(tau)
+        k = self.points_per_segment
+        along = (lambda x: x) if k == 1 else (lambda x: linear_interpolate(x, (x.shape[1] - 1) * k + 1))
         if self.geometry == "sphere":
-            positions = self.positions_in_metres(tau)
+            positions = along(self.positions_in_metres(tau))
             if point_cloud.points.shape[1] == 0:
                 return positions.sum(dim=(1, 2)) * 0.0
-            steps = self._steps(positions.shape[1], point_cloud)
+            steps = self._steps(positions.shape[1], point_cloud, k)
             distance = nearest_obstacle_distance(positions, point_cloud, within=self.clearance, steps=steps)
-            cost = torch.relu(self.clearance - distance).sum(dim=-1)
+            cost = torch.relu(self.clearance - distance).sum(dim=-1) / k
         else:
-            cost = self.penetration(poses, point_cloud, self.safety_margin).sum(dim=(1, 2))
+            cost = self.penetration(along(poses), point_cloud, self.safety_margin, k).sum(dim=(1, 2)) / k
         if self.arm is None or not point_cloud.has_real_points():
             return cost
         return cost + self.arm_penetration(poses, point_cloud, self.arm_margin).sum(dim=(1, 2))

@@ -131,6 +131,10 @@ class CapeConfig(PreTrainedConfig):
     guidance_scale: float = 0.2
     # Where the step is taken: "normalized" as MPD's code ("metric": metres, the same in every direction).
     guidance_space: str = "normalized"
+    # Poses the guidance's cost samples per segment between waypoints (1: the waypoints alone, the paper's), as
+    # MPD's guide interpolates trajectories for collision: a plan whose next waypoint is far away is then
+    # costed along the straight line the arm takes to it, not only where it ends.
+    guidance_points_per_segment: int = 1
     # chi, the paper's guidance start step: guidance at t <= chi only, so early steps keep the data's modes.
     chi: int = 5
     # r_eef (m), the paper's end-effector sphere.
@@ -270,7 +274,7 @@ class CapeConfig(PreTrainedConfig):
                 or self.rtc_plan_candidates < 1):
             raise ValueError(f"rtc_plan_candidates: expected an integer >= 1, or null for plan_candidates, got "
                              f"{self.rtc_plan_candidates!r}")
-        for name in ("plan_candidates", "escalation_candidates", "prior_check_waypoints",
+        for name in ("plan_candidates", "escalation_candidates", "prior_check_waypoints", "guidance_points_per_segment",
                      "prior_check_points_per_segment"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:

@@ -367,6 +367,7 @@ class CapePolicy(PreTrainedPolicy):
             f"| guidance scale lambda | {c.guidance_scale} |\n"
             f"| guidance space | `{c.guidance_space}` |\n"
             f"| guidance start step chi | {c.chi} |\n"
+            f"| cost samples per segment | {c.guidance_points_per_segment} |\n"
             f"| collision sphere radius | {c.sphere_radius} m |\n"
             f"| safety margin | {c.safety_margin} m |\n"
             f"| collision geometry | `{c.collision_geometry}` |\n"
@@ -541,7 +542,7 @@ class CapeModel(nn.Module):
         self.collision_cost = SphereCollisionCost(
             config.sphere_radius, config.safety_margin, positions_in_metres=self.positions_in_metres,
             poses_in_world=self.unnormalize, geometry=config.collision_geometry, arm_links=config.arm_links,
-            arm_margin=config.arm_margin,
+            arm_margin=config.arm_margin, points_per_segment=config.guidance_points_per_segment,
         )
 
     @property

@@ -109,3 +109,41 @@ def test_a_bounded_nearest_point_search_gives_the_same_costs_and_marks_only_far_
         if within is None:
             reference, reference_gradient = cost.detach(), tau.grad.clone()
     assert torch.equal(cost.detach(), reference) and torch.equal(tau.grad, reference_gradient)
+
+
+def test_with_points_per_segment_the_cost_sees_an_obstacle_between_two_far_waypoints_and_pushes_both():
+    # waypoints 0.6 m apart, an obstacle midway: the waypoints alone are clear of it
+    tau = _trajectory([0.0, 0.0, 0.0], [0.6, 0.0, 0.0]).requires_grad_(True)
+    cloud = _cloud([0.3, 0.05, 0.0])
+    assert _cost()(tau, cloud).item() == 0.0
+    sampled = SphereCollisionCost(sphere_radius=0.08, safety_margin=0.06, positions_in_metres=lambda tau: tau[..., :3],
+                                  points_per_segment=2)
+    cost = sampled(tau, cloud)
+    # the midpoint (0.3, 0, 0) is 0.05 m from the point: 0.14 - 0.05 of penetration, over the 2 samples per segment
+    torch.testing.assert_close(cost, torch.tensor([(0.14 - 0.05) / 2]))
+    (gradient,) = torch.autograd.grad(cost.sum(), tau)
+    # descending it moves both ends of the segment away from the point (-y), each by half the midpoint's share
+    torch.testing.assert_close(gradient[0, :, 1], torch.tensor([0.25, 0.25]))
+
+
+def test_points_per_segment_leaves_the_cost_of_finely_spaced_waypoints_nearly_unchanged():
+    tau = _trajectory(*[[0.01 * i, 0.0, 0.0] for i in range(30)])
+    cloud = _cloud([0.15, 0.1, 0.0])
+    at_waypoints = _cost()(tau, cloud)
+    sampled = SphereCollisionCost(sphere_radius=0.08, safety_margin=0.06, positions_in_metres=lambda tau: tau[..., :3],
+                                  points_per_segment=3)(tau, cloud)
+    torch.testing.assert_close(sampled, at_waypoints, rtol=0.02, atol=1e-4)
+
+
+@pytest.mark.parametrize("value", [0, -2, 1.5, True])
+def test_a_bad_guidance_points_per_segment_is_refused_by_name(value):
+    from lerobot_cape.policy.configuration_cape import CapeConfig
+
+    with pytest.raises(ValueError, match="guidance_points_per_segment: expected an integer >= 1"):
+        CapeConfig(guidance_points_per_segment=value)
+
+
+def test_a_policy_with_points_per_segment_costs_its_plans_along_their_segments(make_policy):
+    policy = make_policy(guidance_points_per_segment=3)
+    assert policy.model.collision_cost.points_per_segment == 3
+    assert make_policy().model.collision_cost.points_per_segment == 1  # the paper's: the waypoints alone
