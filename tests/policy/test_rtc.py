@@ -444,3 +444,29 @@ def test_lerobots_rtc_queue_and_latency_tracker_drive_an_episode_with_no_jump(ca
             torch.equal(chunk[i], before) and torch.equal(chunk[i + 1], after)
             for chunk in chunks for i in range(len(chunk) - 1)
         ), "an executed target does not follow the previous one in any chunk"
+
+
+def test_the_repositorys_full_run_checkpoint_saved_before_the_real_time_fields_runs_under_lerobots_rtc_engine():
+    """A checkpoint saved by an earlier version of this package (checkpoints/full_run/cape: before rtc_escalation,
+    rtc_plan_candidates and guidance_points_per_segment existed) loads after the upgrade, each field it lacks at its
+    default, and takes the README's camera settings from the command line as lerobot-rollout passes them."""
+    import json
+    from pathlib import Path
+
+    from lerobot.configs.policies import PreTrainedConfig
+
+    path = Path(__file__).resolve().parents[2] / "checkpoints" / "full_run" / "cape" / "pretrained_model"
+    saved = json.loads((path / "config.json").read_text())
+    assert not {"rtc_escalation", "rtc_plan_candidates", "guidance_points_per_segment"} & set(saved)
+    default = CapePolicy.from_pretrained(path).config
+    assert (default.rtc_escalation, default.rtc_plan_candidates, default.guidance_points_per_segment) == (True, None, 1)
+    config = PreTrainedConfig.from_pretrained(path, cli_overrides=["--rtc_escalation=false", "--rtc_plan_candidates=1"])
+    policy = CapePolicy.from_pretrained(path, config=config).eval()
+    assert (policy.config.rtc_escalation, policy.config.rtc_plan_candidates) == (False, 1)
+    preprocessor, postprocessor = make_pre_post_processors(policy.config, pretrained_path=str(path))
+    env = PandaClutterEnv("medium", "full", max_episode_steps=12, point_cloud_size=512)
+    run = _rtc_episode(policy, preprocessor, postprocessor, env, 0, 0.05)
+    env.close()
+    assert len(run["chunks"]) > 1 and run["outcome"] in ("success", "collision", "not_completed")
+    assert all(torch.isfinite(chunk).all() for chunk in run["chunks"])
+    assert policy.first_plan_rungs == [0] and set(policy.refinement_rungs) <= {0}  # no ladder under RTC
