@@ -129,6 +129,17 @@ def test_chunks_apply_best_of_k_and_the_prior_check_as_select_action_does(make_p
     assert 0 <= policy.refinement_rungs[0] <= len(policy._planner.ladder.levels)
 
 
+def _work_per_chunk(policy, observation, chunks: int, counter: str) -> list[int]:
+    """`counter` of each of `chunks` successive chunks at delay 1, each after 2 waypoints of the last ran."""
+    counts, chunk = [], None
+    with torch.inference_mode():
+        for _ in range(chunks):
+            before = work.snapshot()
+            chunk = _chunk(policy, observation, 1, None if chunk is None else chunk[0, 2:12].clone())
+            counts.append(work.since(before).get(counter, 0))
+    return counts
+
+
 @pytest.mark.parametrize("planner", ["cape", "mpd_refine"])  # the two rows that set it
 @pytest.mark.parametrize("rtc_escalation", [True, False])
 def test_without_rtc_escalation_no_chunk_climbs_the_ladder_and_select_action_still_does(
@@ -141,13 +152,7 @@ def test_without_rtc_escalation_no_chunk_climbs_the_ladder_and_select_action_sti
     T = policy.config.num_diffusion_steps
     delta = policy.config.delta if planner == "cape" else T  # MPD+Refine re-plans from noise
     observation = task_in_workspace(tiny_dataset_stats)
-    passes = []
-    with torch.inference_mode():
-        chunk = None
-        for _ in range(3):
-            before = work.snapshot()
-            chunk = _chunk(policy, observation, 1, None if chunk is None else chunk[0, 2:12].clone())
-            passes.append(work.since(before).get("network_calls", 0))
+    passes = _work_per_chunk(policy, observation, 3, "network_calls")
     if rtc_escalation:
         assert (passes, policy.first_plan_rungs, policy.refinement_rungs) == ([2 * T, delta + T, delta + T], [1], [1, 1])
     else:
@@ -166,13 +171,7 @@ def test_rtc_plan_candidates_sets_k_of_the_chunks_plans_from_noise_and_select_ac
         make_policy, tiny_dataset_stats, planner):
     policy = make_policy(planner=planner, plan_candidates=4, rtc_plan_candidates=1)
     T, observation = policy.config.num_diffusion_steps, task_in_workspace(tiny_dataset_stats)
-    rows = []
-    with torch.inference_mode():
-        chunk = None
-        for _ in range(2):
-            before = work.snapshot()
-            chunk = _chunk(policy, observation, 1, None if chunk is None else chunk[0, 2:12].clone())
-            rows.append(work.since(before).get("network_rows", 0))
+    rows = _work_per_chunk(policy, observation, 2, "network_rows")
     # The first plan is one plan from noise (T single-row passes); MPD+Refine's re-plan too, CAPE's refines.
     assert rows == [T, T if planner == "mpd_refine" else policy.config.delta]
     # The simulation that pauses while the planner thinks draws its best of 4.
