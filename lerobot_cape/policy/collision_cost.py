@@ -237,6 +237,8 @@ class SphereCollisionCost:
         arm_margin: epsilon (m) of the link spheres.
         first_step: control periods from the observation to the trajectory's first pose (Diffusion
             Policy's chunk starts n_obs_steps - 1 periods before it), for a cloud with moving points.
+        points_per_segment: poses the cost samples per segment (interpolated towards the next waypoint), the
+            sum divided by it; 1: the waypoints alone (the paper's). The arm links stay at the waypoints.
     """
 
     def __init__(
