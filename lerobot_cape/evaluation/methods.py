@@ -113,6 +113,12 @@ RTC_WITHOUT_LADDER: dict = {"rtc_escalation": False}
 # 69 -> 75 (9 / 3), Env3 wrist 86 -> 87 (3 / 2) (docs/beyond_the_paper.md, "One first plan under real-time
 # chunking"). Like the switch above it acts only in `predict_action_chunk`.
 RTC_ONE_FIRST_PLAN: dict = {"rtc_plan_candidates": 1}
+# MPD+Refine plans every call from noise, so its K is its search at every re-plan: best of 16 (its sweep's, without
+# latency) takes 0.52 s a call modelled under the wrist camera, best of 4 0.26 s. Given the option on the same
+# validation episodes at its own latency, paired: Env3 wrist 54 -> 73 (20 only with 4, 1 only with 16), crossing
+# wrist 9 -> 27 (20 / 2), late wrist 12 -> 27 (16 / 1); with the full cloud crossing 24 -> 9 (4 / 19) and late
+# 19 -> 37 (21 / 3), mixed, so only its wrist latency jobs take it (no K other than 4 was tried).
+MPD_REFINE_RTC_SEARCH: dict = {"rtc_plan_candidates": 4}
 LATENCY_ONLY: tuple[str, ...] = (*RTC_WITHOUT_LADDER, *RTC_ONE_FIRST_PLAN)
 # Only its switch is: its still-cloud m 2, delta 2 are the paper's, which the limited regime keeps anyway (and
 # another row's m, OMPL's below, holds in both regimes).
@@ -163,7 +169,7 @@ REALTIME_ANCHORS: dict[str, dict] = {ORACLE: {"planner": "ompl_oracle"}}
 ROWS: dict[str, dict] = {**METHODS, **REALTIME_ANCHORS}  # every row any study may name
 # What a row adds under the wrist camera (the limited regime) of its own, beyond `LIMITED_REGIME_INFERENCE`.
 LIMITED_REGIME_ROW_SETTINGS: dict[str, dict] = {"CAPE": {**RTC_WITHOUT_LADDER, **RTC_ONE_FIRST_PLAN},
-                                                "MPD+Refine": RTC_WITHOUT_LADDER}
+                                                "MPD+Refine": {**RTC_WITHOUT_LADDER, **MPD_REFINE_RTC_SEARCH}}
 # Under the wrist camera on the moving scenes CAPE reads the obstacles' motion as the camera's frames show it
 # (`perception.part_motion`: each frame's parts registered against the previous frame; the env's
 # `point_cloud_velocity`), with the full regime's moving-point options. Validation (the full run's training, 100

@@ -168,14 +168,16 @@ def test_under_the_wrist_camera_cape_and_mpd_refine_drop_the_ladder_only_in_jobs
     assert "rtc_escalation" not in checkpoint_inference(main_job_config)
 
 
-def test_under_the_wrist_camera_cape_makes_one_first_plan_only_in_jobs_that_charge_latency(main_job_config):
+def test_under_the_wrist_camera_cape_makes_one_first_plan_and_mpd_refine_searches_4_only_in_jobs_that_charge_latency(
+        main_job_config):
     jobs = plan_jobs(json.loads(resolve_config("reproduce_full").read_text()))
     for job in jobs:
-        expected = job.method == "CAPE" and bool(job.latency) and job.task.endswith("_wrist")
-        assert (job.settings.get("rtc_plan_candidates") == 1) is expected, job.name
-        # best of 4 everywhere else: the paused simulation's plans and the full regime's chunks
-        if job.method == "CAPE":
-            assert job.settings["plan_candidates"] == 4, job.name
+        under = bool(job.latency) and job.task.endswith("_wrist")
+        expected = {"CAPE": 1, "MPD+Refine": 4}.get(job.method) if under else None
+        assert job.settings.get("rtc_plan_candidates") == expected, job.name
+        # their own K everywhere else: the paused simulation's plans and the full regime's chunks
+        if job.method in ("CAPE", "MPD+Refine"):
+            assert job.settings["plan_candidates"] == {"CAPE": 4, "MPD+Refine": 16}[job.method], job.name
     assert not any("rtc_plan_candidates" in j.name for j in jobs if not j.latency)
     assert "rtc_plan_candidates" not in checkpoint_inference(main_job_config)
 
