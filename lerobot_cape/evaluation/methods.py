@@ -117,7 +117,8 @@ RTC_ONE_FIRST_PLAN: dict = {"rtc_plan_candidates": 1}
 # latency) takes 0.52 s a call modelled under the wrist camera, best of 4 0.26 s. Given the option on the same
 # validation episodes at its own latency, paired: Env3 wrist 54 -> 73 (20 only with 4, 1 only with 16), crossing
 # wrist 9 -> 27 (20 / 2), late wrist 12 -> 27 (16 / 1); with the full cloud crossing 24 -> 9 (4 / 19) and late
-# 19 -> 37 (21 / 3), mixed, so only its wrist latency jobs take it (no K other than 4 was tried).
+# 19 -> 37 (21 / 3), mixed (best of 8 there: 14 (5 / 15), 19 (5 / 5)), so only its wrist latency jobs take it
+# (under the wrist camera no K other than 4 was tried).
 MPD_REFINE_RTC_SEARCH: dict = {"rtc_plan_candidates": 4}
 LATENCY_ONLY: tuple[str, ...] = (*RTC_WITHOUT_LADDER, *RTC_ONE_FIRST_PLAN)
 # Only its switch is: its still-cloud m 2, delta 2 are the paper's, which the limited regime keeps anyway (and
