@@ -488,8 +488,7 @@ class RecedingHorizonPlanner:
             tau = refine_with_committed_prefix(self.denoiser, prefix, delta, context, point_cloud)
         else:
             prefix = CommittedPrefix(prefix.waypoints)  # a plan from noise has no prior to re-noise
-            k = self.plan_candidates if self.rtc_plan_candidates is None else self.rtc_plan_candidates
-            tau = self._from_noise(context, point_cloud, prefix, candidates=k)
+            tau = self._from_noise(context, point_cloud, prefix, candidates=self.rtc_plan_candidates)
         rungs = self.first_plan_rungs if first else self.refinement_rungs
         tau = self._escalated(tau, rungs, context, point_cloud, tau_prior=None, executed=m, prefix=prefix,
                               escalate=self.rtc_escalation)
