@@ -91,7 +91,19 @@ CAPE_MOVING_LADDER: dict = {"moving_escalation": False}
 # (MPD+Refine, late at its latency 19 -> 14 of 100) or moved within chance or not at all (DP+Guidance, MPD):
 # theirs stay 0.
 CAPE_MOVING_MARGIN: dict = {"moving_margin": 0.04}
-MOVING_SCENES_ONLY: tuple[str, ...] = (*CAPE_MOVING_LADDER, *CAPE_MOVING_MARGIN)
+# And on the moving scenes its cost samples each segment at 2 poses, not only the waypoints
+# (`guidance_points_per_segment`, as MPD's guide interpolates trajectories for collision): the guidance throws a
+# waypoint an obstacle moved onto far away, and the arm takes the straight line to it. Validation (the full run's
+# training, 100 episodes per cell, paired, episodes only with it / only without), at its own modelled latency /
+# with none: crossing (Full) 82 -> 88 (12 / 6) / 77 -> 79 (9 / 7), late (Full) 91 -> 94 (5 / 2) / 96 -> 98
+# (2 / 0), crossing (Limited) 69 -> 67 (4 / 6) / 72 -> 77 (6 / 1), late (Limited) 75 -> 80 (9 / 4) / 82 -> 86
+# (7 / 3): over the eight cells 54 episodes gained, 29 lost (one-sided sign test p = 0.004), no cell beyond chance
+# alone. Mean latency +1-2 ms. The static scenes keep the paper's waypoints alone (Env3 (Full) 100 -> 100 with
+# it): Table I's cells and names are unchanged. MPD+Refine and MPD, given it on the same episodes at their own
+# latency, moved within chance (MPD+Refine crossing (Full) 24 -> 26, late (Full) 19 -> 17; MPD crossing (Full)
+# 37 -> 35): theirs stay without (docs/beyond_the_paper.md, "The full regime's moving-scene collisions").
+CAPE_MOVING_SEGMENTS: dict = {"guidance_points_per_segment": 2}
+MOVING_SCENES_ONLY: tuple[str, ...] = (*CAPE_MOVING_LADDER, *CAPE_MOVING_MARGIN, *CAPE_MOVING_SEGMENTS)
 # Under real-time chunking and a wrist camera's cloud CAPE keeps every plan as denoised, without the ladder: there
 # newly seen points make the check fire often (at its own modelled latency a re-plan slower than 0.15 s came in
 # 17-53 % of the episodes), one climb sets the latency tracker's delay, the committed prefix, for the rest of the
@@ -152,7 +164,7 @@ METHODS: dict[str, dict] = {
     "MPD+Refine": {"planner": "mpd_refine", **EXTENDED_INFERENCE, **MOVING_OBSTACLE_INFERENCE, "plan_candidates": 16},
     "CAPE (paper)": {"planner": "cape", **PAPER_INFERENCE},
     "CAPE": {"planner": "cape", **EXTENDED_INFERENCE, **MOVING_OBSTACLE_INFERENCE, **CAPE_SCHEDULE,
-             **CAPE_MOVING_LADDER, **CAPE_MOVING_MARGIN},
+             **CAPE_MOVING_LADDER, **CAPE_MOVING_MARGIN, **CAPE_MOVING_SEGMENTS},
     # Classical anchors (evaluation/classical.py): OMPL RRTConnect, no checkpoint; the first sees the
     # layout's true obstacles (an upper bound), the second only the point cloud the policies receive.
     "OMPL (true geometry)": {"planner": "ompl_true_geometry"},
@@ -182,7 +194,7 @@ LIMITED_REGIME_ROW_SETTINGS: dict[str, dict] = {"CAPE": {**RTC_WITHOUT_LADDER, *
 # is unchanged.
 OBSERVED_MOTION: dict = {"obstacle_motion": "observed", "motion_horizon_s": 1.0}
 LIMITED_REGIME_MOVING_ROW_SETTINGS: dict[str, dict] = {
-    "CAPE": {**OBSERVED_MOTION, **CAPE_SCHEDULE, **CAPE_MOVING_LADDER, **CAPE_MOVING_MARGIN},
+    "CAPE": {**OBSERVED_MOTION, **CAPE_SCHEDULE, **CAPE_MOVING_LADDER, **CAPE_MOVING_MARGIN, **CAPE_MOVING_SEGMENTS},
 }
 
 
@@ -213,8 +225,8 @@ def effective_settings(config: PreTrainedConfig) -> dict:
 def method_settings(method: str, task: str, under_latency: bool = False) -> dict:
     """A row's settings on one env task (every inference field it leaves out runs at the paper's default):
     on wrist tasks the extended rows use the limited regime's geometry, a row adds its own
-    `LIMITED_REGIME_ROW_SETTINGS`, and no row the arm links or the obstacles' motion; settings that act only
-    while points move (`MOVING_SCENES_ONLY`, no-ops on a static scene) only on the moving scenes, and those that
+    `LIMITED_REGIME_ROW_SETTINGS`, and no row the arm links or the obstacles' motion; settings chosen for the
+    moving scenes (`MOVING_SCENES_ONLY`: most no-ops on a static scene) only there, and those that
     act only under real-time chunking (`LATENCY_ONLY`) only `under_latency` (a job that charges planning time)."""
     settings = dict(ROWS[method])
     if task not in MOVING_TASKS:

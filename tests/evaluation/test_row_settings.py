@@ -140,16 +140,19 @@ def test_cape_keeps_its_plans_without_the_ladder_and_a_wider_berth_while_points_
     for task in MOVING_TASKS:
         cape = method_settings("CAPE", task)
         assert cape["moving_escalation"] is False and cape["moving_margin"] == 0.04, task
+        assert cape["guidance_points_per_segment"] == 2, task  # the segments costed where points move
         assert (cape["moving_m"], cape["moving_delta"]) == (1, 4), task
         # The motion: read from the full cloud's tracked rows, or as the wrist camera's frames show it.
         assert cape["obstacle_motion"] == ("observed" if task.endswith("_wrist") else "point_identity"), task
         for method in METHODS:
             if method != "CAPE":
                 settings = method_settings(method, task)
-                assert not {"moving_escalation", "moving_margin"} & set(settings), (method, task)
+                assert not {"moving_escalation", "moving_margin", "guidance_points_per_segment"} & set(settings), \
+                    (method, task)
                 assert settings.get("obstacle_motion") != "observed", (method, task)
     for cell in TABLE_CELLS:  # a no-op where nothing moves: Table I's names kept
-        assert not {"moving_margin", "moving_escalation"} & set(method_settings("CAPE", cell.task)), cell.task
+        assert not ({"moving_margin", "moving_escalation", "guidance_points_per_segment"}
+                    & set(method_settings("CAPE", cell.task))), cell.task
         assert method_settings("CAPE", cell.task).get("obstacle_motion") != "observed", cell.task
 
 
