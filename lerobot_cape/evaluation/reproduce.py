@@ -45,6 +45,7 @@ from lerobot_cape.evaluation.methods import (
     DP_CHUNK,
     METHODS,
     MOVING_OBSTACLE_INFERENCE,
+    MOVING_SCENES_ONLY,
     MOVING_TASKS,
     ORACLE,
     REALTIME_CELLS,
@@ -481,8 +482,9 @@ def checkpoint_inference(config: dict) -> dict:
     row's, so that a user who loads it elsewhere plans as the table's CAPE does. The rows themselves do not
     read them (`runner.load_policy` starts every row from the paper's defaults). Not the obstacles' motion:
     whether a cloud's rows stay the same points is a property of the user's pipeline, so a checkpoint loads
-    with the paper's static cost until its user says so."""
-    moving = {*MOVING_OBSTACLE_INFERENCE, "moving_m", "moving_delta", "moving_escalation", "moving_margin"}  # need the motion
+    with the paper's static cost until its user says so; nor what the row sets on the moving scenes alone
+    (`MOVING_SCENES_ONLY`), so that it plans a static scene as the table's CAPE does."""
+    moving = {*MOVING_OBSTACLE_INFERENCE, "moving_m", "moving_delta", *MOVING_SCENES_ONLY}
     row = {k: v for k, v in METHODS["CAPE"].items() if k not in moving}
     return {**config.get("inference", {}), **row}
 

@@ -50,6 +50,8 @@ def main_job_checkpoint(tiny_cape_checkpoint, main_job_config, tmp_path_factory)
     config._save_pretrained(directory)
     saved = json.loads((directory / "config.json").read_text())
     assert saved["arm_links"] is True and saved["plan_candidates"] == 4  # the leak this file guards against
+    # It plans a static scene as the table's CAPE does: nothing the row sets on the moving scenes alone.
+    assert saved["guidance_points_per_segment"] == 1 and saved["moving_margin"] == 0
     return directory
 
 
